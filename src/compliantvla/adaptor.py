@@ -1,0 +1,174 @@
+"""The CompliantVLA adaptor: policy targets + coach advice + force-adaptive VIC, per tick.
+
+Three rates, one safety path:
+
+- env step (20 Hz): ``set_action`` turns one action row into a Cartesian target relative to the
+  current TCP pose; ``on_env_step`` collects coach advice and schedules the next coach request
+  (the coach runs in its own thread, see ``coach.runner``);
+- tick (1 kHz): ``tick`` computes alpha_force from the wrench, the filtered and clamped coach
+  stiffness times alpha, guards stiffness increases with the energy tank, derives critical damping
+  from Lambda and the orientation gains, and calls the controller. No I/O, no waiting, no logging.
+
+Gain pipeline per tick (SPEC.md section 2)::
+
+    K_coach  = clamp(K_VLM, hardware range)          (at env-step rate, when advice changes)
+    K_filt  <- K_filt + 0.005 (K_coach - K_filt)      (franka_ros filter: 0.2 s time constant)
+    alpha    = alpha_force(F)                          (drops at once, recovers with ~50 ms)
+    K_final  = tank_guard(K_filt * alpha)              (held where the tank cannot pay)
+    D_final  = 2 zeta sqrt(K_final M_eff),  M_eff = diag(Lambda)[:3], zeta = 0.7
+    K_o      = 0.15 K_final,  D_o = 2 * 0.707 sqrt(K_o)
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from compliantvla import impedance as imp
+from compliantvla.coach.base import Advice, Coach, CoachInput, ImpedanceRange, Phase
+from compliantvla.coach.rules import RuleCoach
+from compliantvla.coach.runner import CoachRunner
+from compliantvla.controller import ControllerConfig, Gains, ImpedanceController, RobotState, rotvec_to_mat
+from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AdaptorConfig:
+    """Every knob of the adaptor, with units."""
+
+    force_limit_n: float = 30.0
+    alpha_soft_threshold_n: float = 15.0
+    alpha_min: float = imp.ALPHA_MIN
+    alpha_mode: str = "axis"
+    alpha_recovery_time_s: float = 0.05
+    gain_filter_per_tick: float = imp.FRANKA_GAIN_FILTER_PER_TICK
+    zeta: float = imp.ZETA
+    orientation_ratio: float = imp.ORIENTATION_RATIO
+    fixed_effective_mass_kg: float | None = None  # None: M_eff from Lambda
+    limits: imp.GainLimits = field(default_factory=imp.GainLimits)
+    energy_tank: bool = True
+    physics_period_s: float = 0.001
+    coach_period_s: float = 0.5
+    coach_timeout_s: float = 5.0
+    coach_grace_s: float = 2.0
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+
+class Adaptor:
+    """Wraps any end-effector-delta policy's actions with coached, force-adaptive compliance."""
+
+    def __init__(
+        self,
+        coach: Coach | None = None,
+        impedance_range: ImpedanceRange | None = None,
+        config: AdaptorConfig | None = None,
+        fallback: Coach | None = None,
+    ) -> None:
+        self.config = cfg = config or AdaptorConfig()
+        self.coach = coach or RuleCoach()
+        self.impedance_range = impedance_range or ImpedanceRange(300.0, 1500.0)
+        self.runner = CoachRunner(
+            self.coach,
+            fallback=fallback if fallback is not None else RuleCoach(),
+            period_s=cfg.coach_period_s,
+            timeout_s=cfg.coach_timeout_s,
+            grace_s=cfg.coach_grace_s,
+        )
+        self.controller = ImpedanceController(cfg.controller)
+        self._alpha_recover = imp.FirstOrderFilter.coefficient_for(cfg.alpha_recovery_time_s, cfg.physics_period_s)
+        self.target_pos_base_m = np.zeros(3)
+        self.target_rot_base = np.eye(3)
+        self.gripper = -1.0
+        self.commanded_motion_m = np.zeros(3)
+        self.advice: Advice | None = None
+        self.using_fallback = False
+        self.clamp_events = 0
+        self._k_coach = np.full(3, self.impedance_range.max_n_per_m)
+        self._k_filter = imp.FirstOrderFilter(self._k_coach, cfg.gain_filter_per_tick)
+        self.alpha = np.ones(3)
+        self.k_final = self._k_coach.copy()
+        self.tank = imp.EnergyTank()
+        self.gains = Gains()
+
+    # --- episode and env-step rate ---------------------------------------------------------
+
+    def reset(self, state: RobotState, make_input: Callable[[], CoachInput]) -> None:
+        """Start an episode at ``state``: hold the current pose, seed gains from the fallback coach."""
+        self.controller.reset(state)
+        self.target_pos_base_m = state.tcp_pos_base_m.copy()
+        self.target_rot_base = state.tcp_rot_base.copy()
+        self.commanded_motion_m = np.zeros(3)
+        self.runner.reset()
+        self.clamp_events = 0
+        first = self.runner.fallback.advise(make_input()) if self.runner.fallback else None
+        self.advice = first
+        self.using_fallback = True
+        k0 = first.stiffness_n_per_m if first is not None else np.full(3, self.impedance_range.max_n_per_m)
+        self._k_coach = self._clamp(k0)
+        self._k_filter.reset(self._k_coach)
+        self.alpha = np.ones(3)
+        self.k_final = self._k_coach.copy()
+        self.tank = imp.EnergyTank()
+
+    def set_action(self, state: RobotState, action: np.ndarray) -> None:
+        """One action row -> Cartesian target relative to the current TCP pose (robosuite OSC convention)."""
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self.commanded_motion_m = POSITION_SCALE_M * a[:3]
+        self.target_pos_base_m = state.tcp_pos_base_m + self.commanded_motion_m
+        self.target_rot_base = rotvec_to_mat(ROTATION_SCALE_RAD * a[3:6]) @ state.tcp_rot_base
+        self.gripper = float(a[6])
+
+    def on_env_step(self, time_s: float, make_input: Callable[[], CoachInput]) -> None:
+        """Collect finished coach replies, schedule the next request, pick the advice to follow."""
+        self.runner.poll(time_s)
+        self.runner.maybe_request(time_s, make_input)
+        advice, fallback = self.runner.current(time_s, make_input)
+        if advice is not None and advice is not self.advice:
+            self.advice = advice
+            self.using_fallback = fallback
+            self._k_coach = self._clamp(advice.stiffness_n_per_m)
+
+    def _clamp(self, k: np.ndarray) -> np.ndarray:
+        out, clamped = self.config.limits.clamp(k)
+        if clamped:
+            if self.clamp_events == 0:
+                log.warning("coach stiffness %s N/m outside the hardware range; clamped to %s", k, out)
+            self.clamp_events += 1
+        return out
+
+    @property
+    def phase(self) -> Phase | None:
+        return None if self.advice is None else self.advice.phase
+
+    # --- the 1 kHz tick ------------------------------------------------------------------------
+
+    def tick(self, state: RobotState) -> np.ndarray:
+        """Joint torques for this physics tick. Pure computation: no I/O, no locks, no waiting."""
+        cfg = self.config
+        a_raw = imp.alpha_force(
+            state.wrench_base_n[:3], cfg.alpha_soft_threshold_n, cfg.force_limit_n, cfg.alpha_min, cfg.alpha_mode
+        )
+        # Drop at once (safety), recover smoothly (no chattering between force and stiffness).
+        self.alpha = np.minimum(a_raw, self.alpha + self._alpha_recover * (a_raw - self.alpha))
+        k_filt = self._k_filter.step(self._k_coach)
+        k_prop = np.maximum(k_filt * self.alpha, cfg.limits.stiffness_min_n_per_m)
+        if cfg.energy_tank:
+            k_prop = self.tank.guard(self.controller.last_error[:3], self.k_final, k_prop)
+        self.k_final = k_prop
+        m_eff = self.controller.prepare(state)
+        mass = m_eff[:3] if cfg.fixed_effective_mass_kg is None else cfg.fixed_effective_mass_kg
+        g = self.gains
+        g.stiffness_n_per_m = k_prop
+        g.damping_ns_per_m = imp.critical_damping(k_prop, mass, cfg.zeta)
+        g.rot_stiffness_nm_per_rad = cfg.limits.clamp_rot(imp.orientation_stiffness(k_prop, cfg.orientation_ratio))
+        g.rot_damping_nms_per_rad = imp.orientation_damping(g.rot_stiffness_nm_per_rad)
+        tau = self.controller.compute(state, self.target_pos_base_m, self.target_rot_base, g)
+        if cfg.energy_tank:
+            v = self.controller.last_twist[:3]
+            self.tank.refill(float(np.sum(g.damping_ns_per_m * v * v)), cfg.physics_period_s)
+        return tau

@@ -1,0 +1,107 @@
+"""The embedded offline coach: contact phase and anisotropic stiffness from rules, no network.
+
+Phase (from the wrench, EE velocity, gripper state and the commanded motion):
+
+- ``Contact``: |F| >= ``contact_n`` (3 N).
+- ``Retreat``: no contact now, a contact within the last ``retreat_window_s`` and the commanded
+  motion points away from it (along the last contact force, which pushes the hand out of the
+  surface), or upward.
+- ``Approaching``: no contact, but a light force (> ``touch_n``), or the commanded motion is slow
+  (< ``approach_speed_m_per_s``, 15 cm/s: policies slow down near objects).
+- ``Free_motion``: otherwise.
+
+Stiffness (the paper's hierarchy inside the task's impedance range [k_min, k_max]): Free_motion at
+``phase_fraction["Free_motion"]`` of the range (1.0), Approaching and Retreat at 0.6, Contact at
+0.2. Motion-axis rule: along the primary commanded motion axis K is scaled by
+``motion_axis_scale`` (0.7), the constraint axes by ``constraint_axis_scale`` (1.2); in Contact the
+contact-normal axis (largest |F| component) is set to the range minimum. D = ``damping_ratio`` (15 %)
+of K (the paper's 10-20 %; the controller itself uses critical damping from Lambda).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from compliantvla.coach.base import Advice, CoachInput, Phase
+
+DEFAULT_PHASE_FRACTION = {
+    Phase.FREE_MOTION: 1.0,
+    Phase.APPROACHING: 0.6,
+    Phase.RETREAT: 0.6,
+    Phase.CONTACT: 0.2,
+}
+
+
+@dataclass
+class RuleCoach:
+    """Offline coach (``--coach offline``). Deterministic given its inputs and its short memory."""
+
+    contact_n: float = 3.0
+    touch_n: float = 1.0
+    approach_speed_m_per_s: float = 0.15
+    retreat_window_s: float = 2.0
+    motion_axis_scale: float = 0.7
+    constraint_axis_scale: float = 1.2
+    damping_ratio: float = 0.15
+    env_step_s: float = 0.05
+    phase_fraction: dict[Phase, float] = field(default_factory=lambda: dict(DEFAULT_PHASE_FRACTION))
+    name: str = "offline-rules-v1"
+    needs_images: bool = False
+    _last_contact_time_s: float | None = None
+    _last_contact_dir: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def reset(self) -> None:
+        self._last_contact_time_s = None
+        self._last_contact_dir = np.zeros(3)
+
+    def phase(self, inp: CoachInput) -> tuple[Phase, str]:
+        f = np.nan_to_num(np.asarray(inp.wrench_base_n[:3], dtype=float), nan=0.0)
+        fn = float(np.linalg.norm(f))
+        motion = np.asarray(inp.commanded_motion_m, dtype=float)
+        speed = float(np.linalg.norm(motion)) / self.env_step_s
+        if fn >= self.contact_n:
+            self._last_contact_time_s = inp.time_s
+            self._last_contact_dir = f / fn
+            return Phase.CONTACT, f"|F| = {fn:.1f} N >= {self.contact_n:.0f} N"
+        recent = (
+            self._last_contact_time_s is not None
+            and inp.time_s - self._last_contact_time_s <= self.retreat_window_s
+        )
+        if recent and speed > 1e-3:
+            away = float(motion @ self._last_contact_dir) / (np.linalg.norm(motion) + 1e-12)
+            if away > 0.3 or motion[2] > 0.5 * np.linalg.norm(motion):
+                return Phase.RETREAT, "contact ended; commanded motion leads away from it"
+        if fn > self.touch_n:
+            return Phase.APPROACHING, f"light force {fn:.1f} N"
+        if speed < self.approach_speed_m_per_s:
+            down = " downward" if motion[2] < -0.5 * np.linalg.norm(motion) else ""
+            return Phase.APPROACHING, f"slow{down} commanded motion {speed * 100:.1f} cm/s (near contact)"
+        return Phase.FREE_MOTION, f"no contact, moving at {speed * 100:.1f} cm/s"
+
+    def stiffness(self, phase: Phase, inp: CoachInput) -> np.ndarray:
+        rng = inp.impedance_range
+        k = np.full(3, rng.lerp(self.phase_fraction[phase]))
+        motion = np.asarray(inp.commanded_motion_m, dtype=float)
+        if np.linalg.norm(motion) > 1e-4:
+            primary = int(np.argmax(np.abs(motion)))
+            scale = np.full(3, self.constraint_axis_scale)
+            scale[primary] = self.motion_axis_scale
+            k = k * scale
+        if phase is Phase.CONTACT:
+            f = np.nan_to_num(np.asarray(inp.wrench_base_n[:3], dtype=float), nan=0.0)
+            k[int(np.argmax(np.abs(f)))] = rng.min_n_per_m
+        return rng.clip(k)
+
+    def advise(self, inp: CoachInput) -> Advice:
+        phase, why = self.phase(inp)
+        k = self.stiffness(phase, inp)
+        return Advice(
+            phase=phase,
+            stiffness_n_per_m=k,
+            damping_ns_per_m=self.damping_ratio * k,
+            reason=why,
+            source=self.name,
+            time_s=inp.time_s,
+        )

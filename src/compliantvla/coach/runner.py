@@ -1,0 +1,175 @@
+"""Runs a coach off the control path: periodic, asynchronous, with timeouts and a fallback.
+
+- A request is due every ``period_s`` of episode time (default 0.5 s, the paper's "every two action
+  steps"); the input is built only then (so images are rendered only at the coach's rate).
+- At most one request is in flight; each runs in its own daemon thread, so a stalled coach (a
+  10 s HTTP stall) never blocks the caller. A request older than ``timeout_s`` of wall time is
+  abandoned and counted; its late answer is dropped.
+- Advice becomes visible at the first ``poll`` at least ``min_latency_s`` of episode time after it
+  was requested (one env step by default). With a fast coach this makes runs reproducible.
+- The last valid advice is kept with its age. When no valid advice is younger than ``grace_s``,
+  the fallback coach (the offline rules, instant) answers instead and the fallback is counted.
+
+``poll`` and ``maybe_request`` are called at env-step rate by the adaptor, never inside the tick.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from compliantvla.coach.base import Advice, Coach, CoachInput
+
+
+@dataclass
+class CoachStats:
+    """Per-episode coach accounting, written into the results."""
+
+    requests: int = 0
+    replies: int = 0
+    failures: Counter = field(default_factory=Counter)
+    timeouts: int = 0
+    late_replies_dropped: int = 0
+    fallback_polls: int = 0
+    latencies_s: list[float] = field(default_factory=list)
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+
+    def as_dict(self) -> dict:
+        lat = sorted(self.latencies_s)
+        return {
+            "requests": self.requests,
+            "replies": self.replies,
+            "failures": dict(self.failures),
+            "timeouts": self.timeouts,
+            "late_replies_dropped": self.late_replies_dropped,
+            "fallback_polls": self.fallback_polls,
+            "latency_mean_s": sum(lat) / len(lat) if lat else None,
+            "latency_p50_s": lat[len(lat) // 2] if lat else None,
+            "latency_max_s": lat[-1] if lat else None,
+            "prompt_tokens": self.prompt_tokens,
+            "completion_tokens": self.completion_tokens,
+        }
+
+
+class _Request:
+    def __init__(self, inp: CoachInput, sent_wall_s: float) -> None:
+        self.inp = inp
+        self.sent_wall_s = sent_wall_s
+        self.done = threading.Event()
+        self.advice: Advice | None = None
+        self.error: BaseException | None = None
+        self.usage: dict | None = None
+
+
+class CoachRunner:
+    """Schedules a coach and serves its latest valid advice."""
+
+    def __init__(
+        self,
+        coach: Coach,
+        fallback: Coach | None = None,
+        period_s: float = 0.5,
+        timeout_s: float = 5.0,
+        grace_s: float = 2.0,
+        min_latency_s: float = 0.05,
+        wall_clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.coach = coach
+        self.fallback = fallback
+        self.period_s = period_s
+        self.timeout_s = timeout_s
+        self.grace_s = grace_s
+        self.min_latency_s = min_latency_s
+        self._wall = wall_clock
+        self.reset()
+
+    def reset(self) -> None:
+        self.stats = CoachStats()
+        self.latest: Advice | None = None
+        self.latest_received_s: float | None = None
+        self._pending: _Request | None = None
+        self._next_due_s = 0.0
+        for c in (self.coach, self.fallback):
+            if c is not None and hasattr(c, "reset"):
+                c.reset()
+
+    # --- scheduling -------------------------------------------------------------------------
+
+    def due(self, time_s: float) -> bool:
+        return self._pending is None and time_s >= self._next_due_s
+
+    def maybe_request(self, time_s: float, make_input: Callable[[], CoachInput]) -> bool:
+        """Start a request if one is due and none is in flight. Returns True if it started one."""
+        if not self.due(time_s):
+            return False
+        inp = make_input()
+        req = _Request(inp, self._wall())
+        self._pending = req
+        self._next_due_s = time_s + self.period_s
+        self.stats.requests += 1
+        threading.Thread(target=self._work, args=(req,), daemon=True, name="coach-request").start()
+        return True
+
+    def _work(self, req: _Request) -> None:
+        try:
+            req.advice = self.coach.advise(req.inp)
+            usage = getattr(self.coach, "last_usage", None)
+            req.usage = dict(usage) if isinstance(usage, dict) else None
+        except BaseException as err:  # any coach failure is data, never a crash of the run
+            req.error = err
+        finally:
+            req.done.set()
+
+    # --- collecting -------------------------------------------------------------------------
+
+    def poll(self, time_s: float) -> None:
+        """Collect a finished reply (if its minimum latency has passed) or time out a stale request."""
+        req = self._pending
+        if req is None:
+            return
+        if req.done.is_set():
+            if time_s - req.inp.time_s < self.min_latency_s - 1e-9:
+                return
+            self._pending = None
+            latency = self._wall() - req.sent_wall_s
+            if req.error is not None or req.advice is None:
+                self.stats.failures[type(req.error).__name__] += 1
+                return
+            advice = req.advice
+            advice.latency_s = latency
+            advice.time_s = req.inp.time_s
+            self.stats.replies += 1
+            self.stats.latencies_s.append(latency)
+            if req.usage:
+                self.stats.prompt_tokens += int(req.usage.get("prompt_tokens", 0) or 0)
+                self.stats.completion_tokens += int(req.usage.get("completion_tokens", 0) or 0)
+            self.latest = advice
+            self.latest_received_s = time_s
+        elif self._wall() - req.sent_wall_s > self.timeout_s:
+            self.stats.timeouts += 1
+            self._pending = None  # abandoned: its thread may finish later; the answer is dropped
+
+    def advice_age_s(self, time_s: float) -> float | None:
+        return None if self.latest is None else time_s - self.latest.time_s
+
+    def current(self, time_s: float, make_input: Callable[[], CoachInput]) -> tuple[Advice | None, bool]:
+        """The advice to use now and whether it is the fallback's.
+
+        Fallback when the latest valid advice is older than ``grace_s`` (or there is none yet and
+        the first request has been outstanding longer than ``grace_s``).
+        """
+        age = self.advice_age_s(time_s)
+        if age is not None and age <= self.grace_s:
+            return self.latest, False
+        if self.fallback is None:
+            return self.latest, False
+        if age is None and time_s < self.grace_s:
+            return None, False
+        self.stats.fallback_polls += 1
+        advice = self.fallback.advise(make_input())
+        advice.source = f"fallback:{advice.source}"
+        return advice, True

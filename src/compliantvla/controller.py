@@ -1,0 +1,234 @@
+"""The 1 kHz Cartesian variable impedance law, backend-agnostic (numpy only).
+
+    tau = J^T [K_p e_p - D_p v; K_o e_o - D_o w] + N (k_ns (q_0 - q) - d_ns dq) + c(q, dq) + g(q)
+
+- ``e_p = p_d - p``; ``e_o`` the rotation vector of ``R_d R^T`` (quaternion log with sign continuity),
+  both in the base frame; ``[v; w] = J dq``.
+- ``N = I - J^T Jbar^T`` with the dynamically consistent inverse ``Jbar = M^-1 J^T Lambda``.
+- The non-gravity part is rate-limited (``torque_rate_limit_nm_per_tick``, 1 Nm per tick on Franka);
+  the total is saturated to the joint torque limits. Gravity is whatever the backend says it must add
+  (MuJoCo: the model's gravity torque; a real Franka adds gravity itself, so its backend passes 0).
+- A non-finite input never produces a non-finite torque: the controller holds the last finite command
+  and counts the event.
+
+The controller knows nothing about MuJoCo or any simulator: it reads a ``RobotState``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from compliantvla.impedance import operational_space_inertia
+
+FRANKA_TORQUE_LIMIT_NM = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
+
+
+@dataclass
+class RobotState:
+    """Everything the controller needs at one tick. Backends refresh the arrays in place."""
+
+    q_rad: np.ndarray
+    dq_rad_per_s: np.ndarray
+    tcp_pos_base_m: np.ndarray  # (3,)
+    tcp_rot_base: np.ndarray  # (3, 3) base_R_tcp
+    jac_base: np.ndarray  # (6, n): [linear; angular] TCP Jacobian in the base frame
+    mass_matrix: np.ndarray  # (n, n)
+    coriolis_nm: np.ndarray  # (n,) c(q, dq) the controller must add
+    gravity_nm: np.ndarray  # (n,) g(q) the controller must add (0 where the robot adds it)
+    wrench_base_n: np.ndarray  # (6,) external force/torque on the end effector, base frame
+    gripper_opening_m: float = 0.0
+    time_s: float = 0.0
+
+    @classmethod
+    def zeros(cls, n_joints: int = 7) -> RobotState:
+        return cls(
+            q_rad=np.zeros(n_joints),
+            dq_rad_per_s=np.zeros(n_joints),
+            tcp_pos_base_m=np.zeros(3),
+            tcp_rot_base=np.eye(3),
+            jac_base=np.zeros((6, n_joints)),
+            mass_matrix=np.eye(n_joints),
+            coriolis_nm=np.zeros(n_joints),
+            gravity_nm=np.zeros(n_joints),
+            wrench_base_n=np.zeros(6),
+        )
+
+    def tcp_velocity(self) -> np.ndarray:
+        """[v; w] (6,) in the base frame."""
+        return self.jac_base @ self.dq_rad_per_s
+
+
+# --- rotation helpers (numpy; quaternions are w, x, y, z) -----------------------------------------
+
+
+def mat_to_quat(rot: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> unit quaternion (w, x, y, z), w >= 0."""
+    m = rot
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s])
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = np.array([(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s])
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = np.array([(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s])
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = np.array([(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s])
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def quat_log(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion -> rotation vector (3,), angle in [0, pi] (shortest way)."""
+    if q[0] < 0:
+        q = -q
+    v = q[1:]
+    s = np.linalg.norm(v)
+    if s < 1e-12:
+        return 2.0 * v
+    return 2.0 * np.arctan2(s, q[0]) * v / s
+
+
+def rotvec_to_mat(rv: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotation vector -> rotation matrix."""
+    th = float(np.linalg.norm(rv))
+    if th < 1e-12:
+        return np.eye(3)
+    k = rv / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * (kx @ kx)
+
+
+def orientation_error(rot_desired: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """Rotation vector e (base frame) with R_d = exp(e) R, the shortest rotation."""
+    q_err = quat_mul(mat_to_quat(rot_desired), quat_conj(mat_to_quat(rot)))
+    return quat_log(q_err)
+
+
+# --- the controller ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Knobs of the VIC law; units in names. Defaults are Franka's."""
+
+    torque_limit_nm: tuple[float, ...] = FRANKA_TORQUE_LIMIT_NM
+    torque_rate_limit_nm_per_tick: float = 1.0
+    nullspace_stiffness_nm_per_rad: float = 10.0
+    nullspace_damping_nms_per_rad: float = 2.0 * np.sqrt(10.0)
+    max_position_error_m: float | None = None  # serl clips to 0.01; off by default (VLA deltas are larger)
+    max_orientation_error_rad: float | None = None
+
+
+@dataclass
+class Gains:
+    """The six-axis Cartesian gains applied at one tick (base frame, diagonal)."""
+
+    stiffness_n_per_m: np.ndarray = field(default_factory=lambda: np.full(3, 2000.0))
+    damping_ns_per_m: np.ndarray = field(default_factory=lambda: np.full(3, 90.0))
+    rot_stiffness_nm_per_rad: np.ndarray = field(default_factory=lambda: np.full(3, 150.0))
+    rot_damping_nms_per_rad: np.ndarray = field(default_factory=lambda: np.full(3, 17.0))
+
+
+class ImpedanceController:
+    """Computes joint torques for a Cartesian target and gains; holds the rate limiter's memory."""
+
+    def __init__(self, config: ControllerConfig | None = None, n_joints: int = 7) -> None:
+        self.config = config or ControllerConfig()
+        self.n = n_joints
+        self.torque_limit = np.asarray(self.config.torque_limit_nm[:n_joints], dtype=np.float64)
+        self.q_nominal = np.zeros(n_joints)
+        self._tau_prev = np.zeros(n_joints)
+        self._wrench = np.zeros(6)
+        self._eye = np.eye(n_joints)
+        self.nonfinite_events = 0
+        self.last_error = np.zeros(6)
+        self.last_twist = np.zeros(6)
+        self.last_lambda = np.eye(6)
+        self._minv_jt = np.zeros((n_joints, 6))
+
+    def reset(self, state: RobotState, q_nominal: np.ndarray | None = None) -> None:
+        """Start from the current state: posture target, rate limiter seeded with the hold torque."""
+        self.q_nominal = np.array(state.q_rad if q_nominal is None else q_nominal, dtype=np.float64)
+        self._tau_prev = np.array(state.coriolis_nm, dtype=np.float64)
+        self.nonfinite_events = 0
+
+    def prepare(self, state: RobotState) -> np.ndarray:
+        """Per-tick dynamics: Lambda = (J M^-1 J^T)^-1 and Jbar. Returns diag(Lambda) (6,) = M_eff.
+
+        Call once per tick before ``compute`` (the adaptor needs M_eff to set the damping first).
+        """
+        jac = state.jac_base
+        self._minv_jt = np.linalg.solve(state.mass_matrix, jac.T)
+        self.last_lambda = np.linalg.inv(jac @ self._minv_jt + 1e-6 * np.eye(6))
+        return np.diag(self.last_lambda)
+
+    def effective_mass(self, state: RobotState) -> np.ndarray:
+        """Diagonal of Lambda (6,), the M_eff for critical damping."""
+        return self.prepare(state).copy()
+
+    def compute(
+        self,
+        state: RobotState,
+        target_pos_base_m: np.ndarray,
+        target_rot_base: np.ndarray,
+        gains: Gains,
+    ) -> np.ndarray:
+        """Joint torques (n,) for this tick. ``prepare(state)`` must have run for this state."""
+        cfg = self.config
+        e = self.last_error
+        e[:3] = target_pos_base_m - state.tcp_pos_base_m
+        e[3:] = orientation_error(target_rot_base, state.tcp_rot_base)
+        if cfg.max_position_error_m is not None:
+            np.clip(e[:3], -cfg.max_position_error_m, cfg.max_position_error_m, out=e[:3])
+        if cfg.max_orientation_error_rad is not None:
+            np.clip(e[3:], -cfg.max_orientation_error_rad, cfg.max_orientation_error_rad, out=e[3:])
+
+        jac = state.jac_base
+        twist = jac @ state.dq_rad_per_s
+        self.last_twist = twist
+        w = self._wrench
+        w[:3] = gains.stiffness_n_per_m * e[:3] - gains.damping_ns_per_m * twist[:3]
+        w[3:] = gains.rot_stiffness_nm_per_rad * e[3:] - gains.rot_damping_nms_per_rad * twist[3:]
+        tau_task = jac.T @ w
+
+        # Null-space posture: dynamically consistent projector N = I - J^T Jbar^T.
+        jbar = self._minv_jt @ self.last_lambda
+        tau_ns_raw = (
+            cfg.nullspace_stiffness_nm_per_rad * (self.q_nominal - state.q_rad)
+            - cfg.nullspace_damping_nms_per_rad * state.dq_rad_per_s
+        )
+        tau_ns = tau_ns_raw - jac.T @ (jbar.T @ tau_ns_raw)
+
+        tau = tau_task + tau_ns + state.coriolis_nm
+        if not np.all(np.isfinite(tau)) or not np.all(np.isfinite(state.gravity_nm)):
+            self.nonfinite_events += 1
+            tau = self._tau_prev.copy()
+        # Rate limit the controller's own torque (gravity is added after, as franka_ros does).
+        rl = cfg.torque_rate_limit_nm_per_tick
+        tau = self._tau_prev + np.clip(tau - self._tau_prev, -rl, rl)
+        self._tau_prev = tau
+        g = state.gravity_nm if np.all(np.isfinite(state.gravity_nm)) else np.zeros(self.n)
+        return np.clip(tau + g, -self.torque_limit, self.torque_limit)

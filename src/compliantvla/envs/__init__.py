@@ -1,0 +1,1 @@
+"""Environments: the Env protocol and backends (own MuJoCo scenes; LIBERO and ManiSkill later)."""

@@ -1,0 +1,1 @@
+"""Evaluation: the two-stage protocol (baseline vs. adaptor), metrics, reports and plots."""

@@ -1,0 +1,223 @@
+"""The two-stage protocol: one episode of a policy with the benchmark's controller or the adaptor.
+
+Stage ``baseline``: each action row is executed by the env's own controller (``step_baseline``).
+Stage ``adaptor``: the same rows become targets for the adaptor's VIC, which runs at every physics
+tick. Both stages share the seed (so the initial state), the policy and the safety criterion:
+|F| > 30 N on any axis, 3 consecutive samples at the env step rate => ``force_violation``; the
+physics-rate (1 kHz) verdict is recorded beside it (``force_violation_physics``).
+
+Outcomes: ``success``, ``force_violation``, ``timeout``, ``error`` (a policy, coach-independent
+runtime or input failure; the reason is recorded) and ``task_failure`` (the task's own failure
+rule, e.g. the box tipped).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from compliantvla.adaptor import Adaptor, AdaptorConfig
+from compliantvla.coach.base import Coach, CoachInput
+from compliantvla.envs.base import Env
+from compliantvla.policies.base import Policy, PolicyError
+from compliantvla.safety import ForceMonitor
+
+STAGES = ("baseline", "adaptor")
+OUTCOMES = ("success", "force_violation", "timeout", "error", "task_failure")
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """Episode-level knobs shared by both stages."""
+
+    force_limit_n: float = 30.0
+    consecutive_violations: int = 3
+    violation_rate: str = "env"  # "env" (default, the env step rate) or "physics" (every tick)
+    replan_steps: int = 5
+    max_env_steps: int | None = None  # None: the task's limit
+    frame_every_steps: int = 0  # >0: keep camera frames every k env steps (episode recordings)
+    adaptor: AdaptorConfig = AdaptorConfig()
+
+
+def _trace_buffers(n: int) -> dict[str, Any]:
+    return {
+        "time_s": np.zeros(n),
+        "wrench_n": np.zeros((n, 6)),
+        "stiffness_n_per_m": np.zeros((n, 3)),
+        "damping_ns_per_m": np.zeros((n, 3)),
+        "alpha": np.ones((n, 3)),
+        "ee_pos_m": np.zeros((n, 3)),
+        "target_pos_m": np.zeros((n, 3)),
+        "gripper": np.zeros(n),
+        "phase": np.array([""] * n, dtype=object),
+    }
+
+
+def run_episode(
+    env: Env,
+    policy: Policy,
+    stage: str,
+    seed: int,
+    coach: Coach | None = None,
+    config: ProtocolConfig | None = None,
+) -> tuple[dict, dict, dict]:
+    """Run one episode. Returns (record, trace, frames).
+
+    ``record`` is the per-episode results row; ``trace`` holds env-rate time series (see
+    ``_trace_buffers``); ``frames`` the camera images kept every ``frame_every_steps`` steps.
+    """
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; expected one of {STAGES}")
+    cfg = config or ProtocolConfig()
+    task = env.task
+    max_steps = cfg.max_env_steps or task.max_env_steps
+    env_mon = ForceMonitor(cfg.force_limit_n, cfg.consecutive_violations)
+    phys_mon = ForceMonitor(cfg.force_limit_n, cfg.consecutive_violations)
+    decisive = phys_mon if cfg.violation_rate == "physics" else env_mon
+    trace = _trace_buffers(max_steps)
+    frames: dict[str, list] = {"time_s": [], "wrist": [], "overview": []}
+    wall0 = time.perf_counter()
+
+    obs = env.reset(seed)
+    policy.reset(seed)
+    adaptor: Adaptor | None = None
+    needs_images = bool(getattr(policy, "needs_images", False))
+
+    def coach_input() -> CoachInput:
+        s = env.robot_state()
+        return CoachInput(
+            time_s=s.time_s,
+            instruction=task.instruction,
+            wrench_base_n=s.wrench_base_n.copy(),
+            ee_velocity_m_per_s=(s.jac_base[:3] @ s.dq_rad_per_s),
+            gripper_closed=bool(adaptor.gripper > 0) if adaptor else False,
+            commanded_motion_m=adaptor.commanded_motion_m.copy() if adaptor else np.zeros(3),
+            impedance_range=task.impedance_range,
+            images=env.render() if (adaptor and adaptor.coach.needs_images) else {},
+        )
+
+    if stage == "adaptor":
+        adaptor = Adaptor(coach, task.impedance_range, cfg.adaptor)
+        adaptor.reset(env.robot_state(), coach_input)
+
+    base_k = getattr(env, "baseline_gains", None)
+    outcome, reason = "timeout", f"no success within {max_steps} env steps"
+    chunk: np.ndarray | None = None
+    chunk_idx = 0
+    policy_latencies: list[float] = []
+    steps = 0
+    try:
+        for step in range(max_steps):
+            if chunk is None or chunk_idx >= min(cfg.replan_steps, chunk.shape[0]):
+                obs = env.observe(images=needs_images)
+                t0 = time.perf_counter()
+                chunk = policy.infer(obs).actions
+                policy_latencies.append(time.perf_counter() - t0)
+                chunk_idx = 0
+            action = chunk[chunk_idx]
+            chunk_idx += 1
+            if stage == "baseline":
+                wrenches = env.step_baseline(action)
+                phys_mon.update_many(wrenches)
+            else:
+                assert adaptor is not None
+                s = env.robot_state()
+                adaptor.on_env_step(s.time_s, coach_input)
+                adaptor.set_action(s, action)
+                for _ in range(task.ticks_per_step):
+                    s = env.robot_state()
+                    phys_mon.update(s.wrench_base_n)
+                    env.apply(adaptor.tick(s), adaptor.gripper)
+                    env.tick()
+                env.end_step()
+            steps = step + 1
+            s = env.robot_state()
+            env_mon.update(s.wrench_base_n)
+            tr = trace
+            tr["time_s"][step] = s.time_s
+            tr["wrench_n"][step] = s.wrench_base_n
+            tr["ee_pos_m"][step] = s.tcp_pos_base_m
+            tr["gripper"][step] = float(action[6])
+            if adaptor is not None:
+                tr["stiffness_n_per_m"][step] = adaptor.k_final
+                tr["damping_ns_per_m"][step] = adaptor.gains.damping_ns_per_m
+                tr["alpha"][step] = adaptor.alpha
+                tr["target_pos_m"][step] = adaptor.target_pos_base_m
+                tr["phase"][step] = adaptor.phase.value if adaptor.phase else ""
+            elif base_k is not None:
+                tr["stiffness_n_per_m"][step] = base_k.stiffness_n_per_m
+                tr["damping_ns_per_m"][step] = base_k.damping_ns_per_m
+                tr["target_pos_m"][step] = s.tcp_pos_base_m
+            if cfg.frame_every_steps and step % cfg.frame_every_steps == 0:
+                imgs = env.render()
+                if imgs:
+                    frames["time_s"].append(s.time_s)
+                    frames["wrist"].append(imgs["wrist"])
+                    frames["overview"].append(imgs["overview"])
+            if decisive.tripped:
+                outcome = "force_violation"
+                reason = f"|F| > {cfg.force_limit_n:.0f} N for {cfg.consecutive_violations} consecutive samples"
+                break
+            if env.success():
+                outcome, reason = "success", ""
+                break
+            fail = env.failure()
+            if fail:
+                outcome, reason = "task_failure", fail
+                break
+    except PolicyError as err:
+        outcome, reason = "error", f"policy: {err}"
+    except Exception as err:  # a run never crashes the evaluation; the reason is recorded
+        outcome, reason = "error", f"{type(err).__name__}: {err}"
+
+    for key, val in trace.items():
+        trace[key] = val[:steps]
+    record = {
+        "task": task.task_id,
+        "stage": stage,
+        "seed": int(seed),
+        "outcome": outcome,
+        "reason": reason,
+        "peak_force_n": env_mon.peak_force_n.tolist(),
+        "peak_force_physics_n": phys_mon.peak_force_n.tolist(),
+        "violation_samples": env_mon.violation_samples,
+        "violation_samples_physics": phys_mon.violation_samples,
+        "force_violation_physics": phys_mon.tripped,
+        "force_violation_env": env_mon.tripped,
+        "violation_rate": cfg.violation_rate,
+        "invalid_force_samples": env_mon.invalid_samples,
+        "mean_contact_force_n": env_mon.mean_contact_force_n,
+        "steps": steps,
+        "time_to_success_s": float(trace["time_s"][-1]) if outcome == "success" and steps else None,
+        "wall_s": time.perf_counter() - wall0,
+        "policy": getattr(policy, "name", type(policy).__name__),
+        "coach": adaptor.coach.name if adaptor else "none",
+        "policy_latency_mean_s": float(np.mean(policy_latencies)) if policy_latencies else None,
+    }
+    if hasattr(env, "task_metrics"):
+        record["task_metrics"] = env.task_metrics()
+    if adaptor is not None:
+        record["coach_stats"] = adaptor.runner.stats.as_dict()
+        record["gain_clamp_events"] = adaptor.clamp_events
+        record["controller_nonfinite_events"] = adaptor.controller.nonfinite_events
+        record["stiffness_by_phase"] = stiffness_by_phase(trace)
+    return record, trace, frames
+
+
+def stiffness_by_phase(trace: dict) -> dict[str, dict]:
+    """Mean/min/max applied stiffness per phase over an episode's env-rate samples."""
+    out: dict[str, dict] = {}
+    phases = trace["phase"]
+    k = trace["stiffness_n_per_m"]
+    for ph in sorted({p for p in phases if p}):
+        sel = k[phases == ph]
+        out[ph] = {
+            "mean": sel.mean(0).tolist(),
+            "min": sel.min(0).tolist(),
+            "max": sel.max(0).tolist(),
+            "samples": int(sel.shape[0]),
+        }
+    return out

@@ -1,0 +1,235 @@
+"""A policy server speaking openpi's websocket protocol (what ``compliantvla serve`` runs).
+
+Protocol, as openpi's ``WebsocketPolicyServer`` (``src/openpi/serving/websocket_policy_server.py``):
+
+- on connect the server sends the metadata (one binary msgpack frame);
+- per binary request frame (a msgpack observation dict) it answers one binary frame, the policy's
+  reply plus ``"server_timing": {"infer_ms", "prev_total_ms"}``;
+- if anything fails (undecodable request, ``policy.infer`` raising, unencodable reply) it sends the
+  traceback as a text frame and closes the connection with code 1011 (internal error);
+- ``GET /healthz`` answers ``200 OK`` (no API key needed), for load balancers and readiness checks.
+
+Beyond openpi: with ``api_key`` set, the websocket handshake must carry ``Authorization: Api-Key
+<key>`` (the header openpi's client sends) or is refused with HTTP 401; requests larger than
+``max_frame_bytes`` close the connection with code 1009. ``host`` defaults to 127.0.0.1 (openpi
+binds 0.0.0.0): pass ``host="0.0.0.0"`` to serve a robot on another machine.
+
+The served policy's ``infer`` receives the decoded request dict (for openpi clients the LIBERO keys
+``observation/image``, ``observation/wrist_image``, ``observation/state``, ``prompt``) and returns
+either an :class:`ActionChunk` (sent as ``{"actions": (H, 7) float64}``) or a dict, sent as is.
+Calls to ``infer`` are serialised with a lock: policies need not be thread-safe, and, as in openpi's
+single-event-loop server, one connection's inference never overlaps another's.
+"""
+
+from __future__ import annotations
+
+import hmac
+import http
+import importlib
+import logging
+import threading
+import time
+import traceback
+from typing import Any
+
+from compliantvla.policies import msgpack_numpy
+from compliantvla.policies.base import ActionChunk
+from compliantvla.policies.openpi import DEFAULT_MAX_FRAME_BYTES
+from compliantvla.policies.replay import ReplayPolicy
+
+logger = logging.getLogger(__name__)
+
+_CLOSE_INTERNAL_ERROR = 1011
+_ERROR_CLOSE_REASON = "Internal server error. Traceback included in previous frame."
+
+
+def load_policy_spec(spec: str) -> Any:
+    """Build the policy a spec names.
+
+    - ``"replay:PATH"``: a :class:`ReplayPolicy` over the ``.json``/``.npz`` file at PATH.
+    - ``"MODULE:FACTORY"``: ``importlib.import_module(MODULE)``, then ``FACTORY()`` (FACTORY may be
+      dotted, e.g. ``"mypkg.policies:Registry.make_default"``); it must return an object with
+      ``infer``.
+    """
+    kind, sep, rest = spec.partition(":")
+    if not sep or not kind or not rest:
+        raise ValueError(f"policy spec must be 'replay:PATH' or 'MODULE:FACTORY', got {spec!r}")
+    if kind == "replay":
+        return ReplayPolicy.from_file(rest)
+    try:
+        target: Any = importlib.import_module(kind)
+    except ImportError as exc:
+        raise ValueError(f"policy spec {spec!r}: cannot import module {kind!r}: {exc}") from exc
+    for part in rest.split("."):
+        try:
+            target = getattr(target, part)
+        except AttributeError as exc:
+            raise ValueError(f"policy spec {spec!r}: {kind!r} has no attribute {rest!r}") from exc
+    if not callable(target):
+        raise ValueError(f"policy spec {spec!r}: {rest!r} is not callable")
+    policy = target()
+    if not callable(getattr(policy, "infer", None)):
+        raise ValueError(
+            f"policy spec {spec!r}: factory returned {type(policy).__name__}, which has no infer()"
+        )
+    return policy
+
+
+def _reply_dict(result: Any) -> dict[str, Any]:
+    if isinstance(result, ActionChunk):
+        return {"actions": result.actions}
+    if isinstance(result, dict):
+        return dict(result)
+    raise TypeError(f"policy.infer must return an ActionChunk or a dict, got {type(result).__name__}")
+
+
+class PolicyServer:
+    """Serve ``policy`` over openpi's websocket protocol.
+
+    Background use (tests, one-machine runs)::
+
+        with PolicyServer(policy, port=0) as server:   # port 0: a free port, see server.port
+            client = OpenPIClient(port=server.port)
+
+    Foreground use (``compliantvla serve``): ``PolicyServer(policy, host="0.0.0.0").serve_forever()``.
+
+    Args:
+        policy: an object with ``infer(dict) -> ActionChunk | dict``.
+        host: interface to bind.
+        port: TCP port; 0 picks a free one (read it from ``.port`` after ``start``).
+        api_key: when set, clients must send ``Authorization: Api-Key <key>``.
+        metadata: the first frame every client receives; default ``{"policy_name": policy.name}``.
+        max_frame_bytes: largest request frame accepted (``None``: unlimited, like openpi).
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        api_key: str | None = None,
+        metadata: dict[str, Any] | None = None,
+        *,
+        max_frame_bytes: int | None = DEFAULT_MAX_FRAME_BYTES,
+    ) -> None:
+        self.policy = policy
+        self.host = host
+        self.port = int(port)
+        self.api_key = api_key
+        if metadata is None:
+            metadata = {"policy_name": str(getattr(policy, "name", type(policy).__name__))}
+        self.metadata = dict(metadata)
+        self.max_frame_bytes = max_frame_bytes
+        self._metadata_frame = msgpack_numpy.packb(self.metadata)
+        self._infer_lock = threading.Lock()
+        self._server: Any = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        """``ws://host:port`` (the bound port once started)."""
+        return f"ws://{self.host}:{self.port}"
+
+    # -- lifecycle ----------------------------------------------------------------------------
+
+    def _bind(self) -> None:
+        if self._server is not None:
+            raise RuntimeError(f"policy server already running at {self.url}")
+        from websockets.sync.server import serve
+
+        self._server = serve(
+            self._handle,
+            self.host,
+            self.port,
+            compression=None,
+            max_size=self.max_frame_bytes,
+            process_request=self._process_request,
+        )
+        self.port = int(self._server.socket.getsockname()[1])
+        logger.info("policy server %s listening on %s", self.metadata.get("policy_name", ""), self.url)
+
+    def start(self) -> PolicyServer:
+        """Bind and serve in a background (daemon) thread; returns self."""
+        self._bind()
+        self._thread = threading.Thread(
+            target=self._server.serve_forever, name=f"PolicyServer:{self.port}", daemon=True
+        )
+        self._thread.start()
+        return self
+
+    def serve_forever(self) -> None:
+        """Bind and serve in this thread until ``stop()`` (from another thread) or Ctrl-C."""
+        self._bind()
+        try:
+            self._server.serve_forever()
+        except KeyboardInterrupt:
+            logger.info("policy server interrupted")
+        finally:
+            self.stop()
+
+    def stop(self) -> None:
+        """Stop accepting, close open connections (code 1001) and wait for handlers. Idempotent."""
+        server, self._server = self._server, None
+        if server is not None:
+            server.shutdown()
+        thread, self._thread = self._thread, None
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=10.0)
+
+    def __enter__(self) -> PolicyServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- protocol -----------------------------------------------------------------------------
+
+    def _process_request(self, connection: Any, request: Any) -> Any:
+        """Health check and API key check, before the websocket handshake completes."""
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.api_key is not None:
+            expected = f"Api-Key {self.api_key}".encode()
+            given = (request.headers.get("Authorization") or "").encode()
+            if not hmac.compare_digest(given, expected):
+                logger.warning(
+                    "refused connection from %s: wrong or missing API key", connection.remote_address
+                )
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED, "wrong or missing API key\n")
+        return None
+
+    def _handle(self, connection: Any) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        peer = connection.remote_address  # unavailable once the socket is closed
+        logger.info("connection from %s opened", peer)
+        try:
+            connection.send(self._metadata_frame)
+            prev_total_s: float | None = None
+            while True:
+                message = connection.recv()
+                start_s = time.monotonic()
+                try:
+                    if isinstance(message, str):
+                        raise TypeError("expected a binary msgpack frame, got a text frame")
+                    obs = msgpack_numpy.unpackb(message)
+                    infer_start_s = time.monotonic()
+                    with self._infer_lock:
+                        result = self.policy.infer(obs)
+                    infer_s = time.monotonic() - infer_start_s
+                    reply = _reply_dict(result)
+                    timing = {"infer_ms": infer_s * 1000.0}
+                    if prev_total_s is not None:
+                        # as openpi: the previous request's total, which includes its send time
+                        timing["prev_total_ms"] = prev_total_s * 1000.0
+                    reply["server_timing"] = timing
+                    frame = msgpack_numpy.packb(reply)
+                except Exception:
+                    logger.exception("policy server request from %s failed", peer)
+                    connection.send(traceback.format_exc())
+                    connection.close(code=_CLOSE_INTERNAL_ERROR, reason=_ERROR_CLOSE_REASON)
+                    return
+                connection.send(frame)
+                prev_total_s = time.monotonic() - start_s
+        except ConnectionClosed:
+            logger.info("connection from %s closed", peer)
