@@ -14,7 +14,10 @@ Stiffness (the paper's hierarchy inside the task's impedance range [k_min, k_max
 ``phase_fraction["Free_motion"]`` of the range (1.0), Approaching and Retreat at 0.6, Contact at
 0.2. Motion-axis rule: along the primary commanded motion axis K is scaled by
 ``motion_axis_scale`` (0.7), the constraint axes by ``constraint_axis_scale`` (1.2); in Contact the
-contact-normal axis (largest |F| component) is set to the range minimum. D = ``damping_ratio`` (15 %)
+contact-normal axis (largest |F| component) is set to the range minimum. Where the task's
+``motion_axis_role`` (``CoachInput.extra``) is "transmit" (the motion itself pushes, e.g. a heavy
+box), the motion axis keeps its stiffness and in Contact goes to the range maximum (alpha_force still
+bounds the force), and the strongest other force axis becomes the compliant one. D = ``damping_ratio`` (15 %)
 of K (the paper's 10-20 %; the controller itself uses critical damping from Lambda).
 """
 
@@ -84,13 +87,19 @@ class RuleCoach:
         rng = inp.impedance_range
         k = np.full(3, rng.lerp(self.phase_fraction[phase]))
         motion = np.asarray(inp.commanded_motion_m, dtype=float)
-        if np.linalg.norm(motion) > 1e-4:
-            primary = int(np.argmax(np.abs(motion)))
+        transmit = inp.extra.get("motion_axis_role") == "transmit"
+        primary = int(np.argmax(np.abs(motion))) if np.linalg.norm(motion) > 1e-4 else None
+        if primary is not None:
             scale = np.full(3, self.constraint_axis_scale)
-            scale[primary] = self.motion_axis_scale
+            scale[primary] = 1.0 if transmit else self.motion_axis_scale
             k = k * scale
         if phase is Phase.CONTACT:
             f = np.nan_to_num(np.asarray(inp.wrench_base_n[:3], dtype=float), nan=0.0)
+            if transmit and primary is not None:
+                # The motion pushes the object: keep it stiff (alpha_force bounds the force) and make
+                # the strongest other axis (usually the table normal) the compliant one.
+                k[primary] = rng.max_n_per_m
+                f[primary] = 0.0
             k[int(np.argmax(np.abs(f)))] = rng.min_n_per_m
         return rng.clip(k)
 

@@ -36,6 +36,10 @@ class TaskSpec:
     impedance_range: ImpedanceRange
     benchmark: str = "mujoco"
     notes: str = ""
+    # How the primary motion axis relates to the task force: "free" (motion is not resisted, e.g.
+    # wiping strokes: lower K along it) or "transmit" (the motion itself must push, e.g. a heavy
+    # box: keep K along it high and let alpha_force bound the force).
+    motion_axis_role: str = "free"
 
     @property
     def ticks_per_step(self) -> int:

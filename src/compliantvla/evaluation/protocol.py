@@ -97,6 +97,7 @@ def run_episode(
             commanded_motion_m=adaptor.commanded_motion_m.copy() if adaptor else np.zeros(3),
             impedance_range=task.impedance_range,
             images=env.render() if (adaptor and adaptor.coach.needs_images) else {},
+            extra={"motion_axis_role": task.motion_axis_role, "task_id": task.task_id},
         )
 
     if stage == "adaptor":

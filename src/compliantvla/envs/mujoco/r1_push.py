@@ -1,6 +1,6 @@
 """R1: "push the heavy box to the target position" (the paper's real-world pushing task).
 
-A 3 kg box (12 x 12 x 10 cm) rests on the table (friction 0.4, so ~12 N to slide it); a target
+A 3 kg box (12 x 12 x 10 cm) rests on the table (friction 0.35 against the table's 0.4: MuJoCo takes the larger, 0.4, so ~12 N to slide it); a target
 region lies 15-20 cm beyond it, away from the robot. Success: the box centre within 2 cm of the
 target centre (in the table plane) while upright. Failure: the box tips (its up axis more than 25
 degrees from vertical). The seed randomises the box and target positions.
@@ -27,11 +27,12 @@ class PushBox(FrankaScene):
     task = TaskSpec(
         task_id="R1",
         instruction="push the heavy box to the target position",
-        max_env_steps=300,
+        max_env_steps=500,
         control_hz=20.0,
         physics_hz=1000.0,
         impedance_range=ImpedanceRange(800.0, 2000.0),
         notes="3 kg box, table friction 0.4; paper: pushing stiffness 800-1000 N/m",
+        motion_axis_role="transmit",
     )
 
     def build(self, spec: mujoco.MjSpec) -> None:
@@ -40,7 +41,7 @@ class PushBox(FrankaScene):
         box = spec.worldbody.add_body(name="box", pos=[0.45, 0, TABLE_TOP_Z_M + BOX_HALF_M[2]])
         box.add_freejoint(name="box_free")
         box.add_geom(name="box_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=BOX_HALF_M.tolist(),
-                     mass=BOX_MASS_KG, friction=[0.4, 0.005, 0.0001], material="box_mat")
+                     mass=BOX_MASS_KG, friction=[0.35, 0.005, 0.0001], material="box_mat")
         tgt = spec.worldbody.add_body(name="target", pos=[0.62, 0, TABLE_TOP_Z_M + 0.0005], mocap=True)
         tgt.add_geom(name="target_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[SUCCESS_RADIUS_M * 2, 0.0005, 0],
                      contype=0, conaffinity=0, material="target_mat")

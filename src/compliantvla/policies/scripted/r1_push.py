@@ -16,8 +16,12 @@ FINGER_RADIUS_M = 0.012
 @dataclass
 class PushBoxPolicy(ScriptedPolicy):
     name: str = "scripted-R1"
-    push_step_m: float = 0.0075  # 15 cm/s
+    push_step_m: float = 0.01  # 20 cm/s
     clearance_m: float = 0.003
+
+    def reset(self, seed: int) -> None:
+        super().reset(seed)
+        self._u2: np.ndarray | None = None
 
     def plan(self, obs) -> list[Waypoint]:
         pv = obs.privileged
@@ -26,11 +30,18 @@ class PushBoxPolicy(ScriptedPolicy):
         half = float(pv["box_half"][0])
         to_target = target - box[:2]
         dist = float(np.linalg.norm(to_target))
-        u2 = to_target / dist if dist > 1e-6 else np.array([1.0, 0.0])
+        if self._u2 is None:
+            self._u2 = to_target / max(dist, 1e-6)
+        # Steer toward the target while the box is well short of it; never flip the push direction
+        # (a box that slid past the target is not chased around).
+        along = float(to_target @ self._u2)
+        if along > 0.03:
+            self._u2 = to_target / dist
+        u2 = self._u2
         u = np.array([u2[0], u2[1], 0.0])
         z_push = pv["table_z"] + FINGERTIP_BELOW_TCP_M + self.clearance_m
         behind = np.array([*(box[:2] - u2 * (half + FINGER_RADIUS_M + 0.05)), z_push])
-        done = dist <= 0.008
+        done = along <= 0.008
         push_goal = np.array([*(target - u2 * (half + FINGER_RADIUS_M)), z_push])
         return [
             Waypoint(pos=behind + [0, 0, 0.13], step_m=0.02, tol_m=0.01, name="above"),
