@@ -42,7 +42,7 @@ class AdaptorConfig:
     """Every knob of the adaptor, with units."""
 
     force_limit_n: float = 30.0
-    alpha_soft_threshold_n: float = 15.0
+    alpha_soft_threshold_n: float = 20.0
     alpha_min: float = imp.ALPHA_MIN
     alpha_mode: str = "axis"
     alpha_recovery_time_s: float = 0.05
@@ -80,7 +80,9 @@ class Adaptor:
             grace_s=cfg.coach_grace_s,
         )
         self.controller = ImpedanceController(cfg.controller)
-        self._alpha_recover = imp.FirstOrderFilter.coefficient_for(cfg.alpha_recovery_time_s, cfg.physics_period_s)
+        self._alpha_recover = imp.FirstOrderFilter.coefficient_for(
+            cfg.alpha_recovery_time_s, cfg.physics_period_s
+        )
         self.target_pos_base_m = np.zeros(3)
         self.target_rot_base = np.eye(3)
         self.gripper = -1.0
@@ -151,7 +153,11 @@ class Adaptor:
         """Joint torques for this physics tick. Pure computation: no I/O, no locks, no waiting."""
         cfg = self.config
         a_raw = imp.alpha_force(
-            state.wrench_base_n[:3], cfg.alpha_soft_threshold_n, cfg.force_limit_n, cfg.alpha_min, cfg.alpha_mode
+            state.wrench_base_n[:3],
+            cfg.alpha_soft_threshold_n,
+            cfg.force_limit_n,
+            cfg.alpha_min,
+            cfg.alpha_mode,
         )
         # Drop at once (safety), recover smoothly (no chattering between force and stiffness).
         self.alpha = np.minimum(a_raw, self.alpha + self._alpha_recover * (a_raw - self.alpha))
@@ -165,7 +171,9 @@ class Adaptor:
         g = self.gains
         g.stiffness_n_per_m = k_prop
         g.damping_ns_per_m = imp.critical_damping(k_prop, mass, cfg.zeta)
-        g.rot_stiffness_nm_per_rad = cfg.limits.clamp_rot(imp.orientation_stiffness(k_prop, cfg.orientation_ratio))
+        g.rot_stiffness_nm_per_rad = cfg.limits.clamp_rot(
+            imp.orientation_stiffness(k_prop, cfg.orientation_ratio)
+        )
         g.rot_damping_nms_per_rad = imp.orientation_damping(g.rot_stiffness_nm_per_rad)
         tau = self.controller.compute(state, self.target_pos_base_m, self.target_rot_base, g)
         if cfg.energy_tank:

@@ -109,7 +109,9 @@ class GainLimits:
         return out, bool(bad.any() or np.any(out != k))
 
     def clamp_rot(self, stiffness_nm_per_rad: np.ndarray) -> np.ndarray:
-        return np.clip(stiffness_nm_per_rad, self.rot_stiffness_min_nm_per_rad, self.rot_stiffness_max_nm_per_rad)
+        return np.clip(
+            stiffness_nm_per_rad, self.rot_stiffness_min_nm_per_rad, self.rot_stiffness_max_nm_per_rad
+        )
 
 
 class FirstOrderFilter:

@@ -14,7 +14,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 
-class Phase(str, enum.Enum):
+class Phase(enum.StrEnum):
     """Contact phases, in the paper's names."""
 
     FREE_MOTION = "Free_motion"

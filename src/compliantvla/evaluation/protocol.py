@@ -14,7 +14,7 @@ rule, e.g. the box tipped).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -39,7 +39,7 @@ class ProtocolConfig:
     replan_steps: int = 5
     max_env_steps: int | None = None  # None: the task's limit
     frame_every_steps: int = 0  # >0: keep camera frames every k env steps (episode recordings)
-    adaptor: AdaptorConfig = AdaptorConfig()
+    adaptor: AdaptorConfig = field(default_factory=AdaptorConfig)
 
 
 def _trace_buffers(n: int) -> dict[str, Any]:
@@ -160,7 +160,9 @@ def run_episode(
                     frames["overview"].append(imgs["overview"])
             if decisive.tripped:
                 outcome = "force_violation"
-                reason = f"|F| > {cfg.force_limit_n:.0f} N for {cfg.consecutive_violations} consecutive samples"
+                reason = (
+                    f"|F| > {cfg.force_limit_n:.0f} N for {cfg.consecutive_violations} consecutive samples"
+                )
                 break
             if env.success():
                 outcome, reason = "success", ""

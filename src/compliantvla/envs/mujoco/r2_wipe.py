@@ -41,19 +41,38 @@ class WipeBoard(FrankaScene):
         spec.add_material(name="board_mat", rgba=[0.95, 0.95, 0.97, 1])
         spec.add_material(name="mark_mat", rgba=[0.05, 0.1, 0.6, 1])
         spec.add_material(name="eraser_mat", rgba=[0.15, 0.15, 0.15, 1])
-        board = spec.worldbody.add_body(name="board", pos=[0.5, 0, TABLE_TOP_Z_M + BOARD_HALF_M[2]], mocap=True)
-        board.add_geom(name="board_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=BOARD_HALF_M.tolist(),
-                       friction=[0.3, 0.005, 0.0001], material="board_mat")
+        board = spec.worldbody.add_body(
+            name="board", pos=[0.5, 0, TABLE_TOP_Z_M + BOARD_HALF_M[2]], mocap=True
+        )
+        board.add_geom(
+            name="board_geom",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=BOARD_HALF_M.tolist(),
+            friction=[0.3, 0.005, 0.0001],
+            material="board_mat",
+        )
         nx, ny = MARK_CELLS
         for i in range(nx * ny):
-            board.add_geom(name=f"mark_{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                           size=[PATCH_M / 2 * 0.95, PATCH_M / 2 * 0.95, 0.0003],
-                           pos=[0, 0, BOARD_HALF_M[2] + 0.0003], contype=0, conaffinity=0, material="mark_mat")
+            board.add_geom(
+                name=f"mark_{i}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[PATCH_M / 2 * 0.95, PATCH_M / 2 * 0.95, 0.0003],
+                pos=[0, 0, BOARD_HALF_M[2] + 0.0003],
+                contype=0,
+                conaffinity=0,
+                material="mark_mat",
+            )
         # The eraser pad, held between the (closed) fingers: part of the hand, so the F/T sensor carries it.
         hand = spec.body("hand")
-        hand.add_geom(name="eraser", type=mujoco.mjtGeom.mjGEOM_BOX, size=ERASER_HALF_M.tolist(),
-                      pos=[0, 0, 0.1034 + ERASER_HALF_M[2] * 0.2], mass=0.05,
-                      friction=[0.3, 0.005, 0.0001], material="eraser_mat")
+        hand.add_geom(
+            name="eraser",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=ERASER_HALF_M.tolist(),
+            pos=[0, 0, 0.1034 + ERASER_HALF_M[2] * 0.2],
+            mass=0.05,
+            friction=[0.3, 0.005, 0.0001],
+            material="eraser_mat",
+        )
 
     def reset_task(self, rng: np.random.Generator) -> None:
         m, d = self.model, self.data
@@ -85,7 +104,9 @@ class WipeBoard(FrankaScene):
         total = 0.0
         for i in range(d.ncon):
             c = d.contact[i]
-            if (c.geom1 == self._eraser and c.geom2 == self._board) or (c.geom2 == self._eraser and c.geom1 == self._board):
+            if (c.geom1 == self._eraser and c.geom2 == self._board) or (
+                c.geom2 == self._eraser and c.geom1 == self._board
+            ):
                 mujoco.mj_contactForce(m, d, i, self._f6)
                 total += abs(self._f6[0])
         return total
@@ -113,8 +134,12 @@ class WipeBoard(FrankaScene):
         return self.cleaned_fraction() >= SUCCESS_FRACTION
 
     def privileged(self) -> dict:
-        return {"patch_xy": self._patch_xy.copy(), "cleaned": self._cleaned.copy(), "board_top_z": self._board_top_z,
-                "eraser_half": ERASER_HALF_M.copy()}
+        return {
+            "patch_xy": self._patch_xy.copy(),
+            "cleaned": self._cleaned.copy(),
+            "board_top_z": self._board_top_z,
+            "eraser_half": ERASER_HALF_M.copy(),
+        }
 
     def task_metrics(self) -> dict:
         return {"cleaned_fraction": self.cleaned_fraction()}

@@ -78,10 +78,18 @@ def franka_spec() -> mujoco.MjSpec:
     hand.add_site(name="tcp", pos=[0, 0, TCP_OFFSET_M], size=[0.005, 0, 0], group=4)
     # Camera frame: looks along -z_cam; z_cam = -z_hand so it looks along the fingers.
     hand.add_camera(name="wrist", pos=[0.07, 0.0, 0.02], xyaxes=[0, 1, 0, 1, 0, 0], fovy=75)
-    spec.add_sensor(name="wrist_force", type=mujoco.mjtSensor.mjSENS_FORCE,
-                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname="ft_sensor")
-    spec.add_sensor(name="wrist_torque", type=mujoco.mjtSensor.mjSENS_TORQUE,
-                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname="ft_sensor")
+    spec.add_sensor(
+        name="wrist_force",
+        type=mujoco.mjtSensor.mjSENS_FORCE,
+        objtype=mujoco.mjtObj.mjOBJ_SITE,
+        objname="ft_sensor",
+    )
+    spec.add_sensor(
+        name="wrist_torque",
+        type=mujoco.mjtSensor.mjSENS_TORQUE,
+        objtype=mujoco.mjtObj.mjOBJ_SITE,
+        objname="ft_sensor",
+    )
     # Offscreen rendering at the VLA's image size; shadows and reflections are off at render time.
     spec.visual.global_.offwidth = 224
     spec.visual.global_.offheight = 224

@@ -91,7 +91,9 @@ class FrankaScene:
         self._arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
         if not (np.all(self._arm_dof == np.arange(7)) and np.all(self._arm_qpos == np.arange(7))):
             raise RuntimeError("expected the arm joints to be the model's first seven dofs")
-        self._finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ("finger_joint1", "finger_joint2")])
+        self._finger_qpos = np.array(
+            [m.jnt_qposadr[m.joint(j).id] for j in ("finger_joint1", "finger_joint2")]
+        )
         self._tcp = m.site("tcp").id
         self._ft = m.site("ft_sensor").id
         self._hand = m.body("hand").id
@@ -119,15 +121,28 @@ class FrankaScene:
         wb = spec.worldbody
         spec.add_material(name="table_mat", rgba=[0.55, 0.42, 0.3, 1])
         spec.add_material(name="floor_mat", rgba=[0.3, 0.3, 0.32, 1])
-        wb.add_light(name="key", pos=[0.6, -0.6, 1.8], dir=[0, 0.3, -1], diffuse=[0.7, 0.7, 0.7],
-                     castshadow=False)
-        wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1], pos=[0, 0, -0.75],
-                    material="floor_mat")
-        wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.45, 0.6, 0.02],
-                    pos=[0.62, 0, TABLE_TOP_Z_M - 0.02], friction=[0.4, 0.005, 0.0001], material="table_mat")
+        wb.add_light(
+            name="key", pos=[0.6, -0.6, 1.8], dir=[0, 0.3, -1], diffuse=[0.7, 0.7, 0.7], castshadow=False
+        )
+        wb.add_geom(
+            name="floor",
+            type=mujoco.mjtGeom.mjGEOM_PLANE,
+            size=[3, 3, 0.1],
+            pos=[0, 0, -0.75],
+            material="floor_mat",
+        )
+        wb.add_geom(
+            name="table",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.45, 0.6, 0.02],
+            pos=[0.62, 0, TABLE_TOP_Z_M - 0.02],
+            friction=[0.4, 0.005, 0.0001],
+            material="table_mat",
+        )
         eye = np.array([1.45, -0.55, 0.75])
-        wb.add_camera(name="overview", pos=eye.tolist(), xyaxes=look_at_xyaxes(eye, np.array([0.55, 0, 0.05])),
-                      fovy=50)
+        wb.add_camera(
+            name="overview", pos=eye.tolist(), xyaxes=look_at_xyaxes(eye, np.array([0.55, 0, 0.05])), fovy=50
+        )
 
     def build(self, spec: mujoco.MjSpec) -> None:
         """Add the task's bodies to ``spec`` (called once, before compiling)."""

@@ -100,7 +100,9 @@ class ScriptedPolicy:
         # Own stream, offset from the env's seed so policy noise is independent of the scene's.
         self.rng = np.random.default_rng([seed, 7919])
         imp = self.imperfections
-        self.bias_m = np.array([*self.rng.normal(0.0, imp.bias_sigma_m, 2), 0.0]) if imp.bias_sigma_m else np.zeros(3)
+        self.bias_m = (
+            np.array([*self.rng.normal(0.0, imp.bias_sigma_m, 2), 0.0]) if imp.bias_sigma_m else np.zeros(3)
+        )
         self._pending: np.ndarray | None = None
         self.stage = 0
         self.stage_steps = 0

@@ -35,16 +35,37 @@ class WipeBoardPolicy(ScriptedPolicy):
             rows = np.append(rows, hi[1] - 0.01)
         wps = [
             Waypoint(pos=np.array([lo[0], rows[0], z_press + 0.08]), step_m=0.02, tol_m=0.01, name="above"),
-            Waypoint(pos=np.array([lo[0], rows[0], z_press]), step_m=0.006, tol_m=0.004, surface_normal=DOWN,
-                     name="descend", max_steps=30),
+            Waypoint(
+                pos=np.array([lo[0], rows[0], z_press]),
+                step_m=0.006,
+                tol_m=0.004,
+                surface_normal=DOWN,
+                name="descend",
+                max_steps=30,
+            ),
         ]
         for i, y in enumerate(rows):
             xs = (lo[0], hi[0]) if i % 2 == 0 else (hi[0], lo[0])
             for x in xs:
-                wps.append(Waypoint(pos=np.array([x, y, z_press]), step_m=self.stroke_step_m, tol_m=0.006,
-                                    surface_normal=DOWN, name="wipe", max_steps=30))
-        wps.append(Waypoint(pos=np.array([wps[-1].pos[0], rows[-1], z_press + 0.1]), step_m=0.01, tol_m=0.01,
-                            gripper=1.0, name="lift"))
+                wps.append(
+                    Waypoint(
+                        pos=np.array([x, y, z_press]),
+                        step_m=self.stroke_step_m,
+                        tol_m=0.006,
+                        surface_normal=DOWN,
+                        name="wipe",
+                        max_steps=30,
+                    )
+                )
+        wps.append(
+            Waypoint(
+                pos=np.array([wps[-1].pos[0], rows[-1], z_press + 0.1]),
+                step_m=0.01,
+                tol_m=0.01,
+                gripper=1.0,
+                name="lift",
+            )
+        )
         return wps
 
     def plan(self, obs) -> list[Waypoint]:

@@ -1,0 +1,363 @@
+"""The ``compliantvla`` command line: eval, run, serve, coach, plot, bench."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from compliantvla import __version__
+
+
+def _tasks(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def _protocol(args: argparse.Namespace):
+    from compliantvla.adaptor import AdaptorConfig
+    from compliantvla.evaluation.protocol import ProtocolConfig
+
+    return ProtocolConfig(
+        force_limit_n=args.force_limit,
+        violation_rate=args.violation_rate,
+        replan_steps=args.replan_steps,
+        max_env_steps=args.max_steps,
+        frame_every_steps=getattr(args, "frames_every", 0),
+        adaptor=AdaptorConfig(force_limit_n=args.force_limit, coach_period_s=args.coach_period),
+    )
+
+
+def _add_protocol_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--severity", type=float, default=1.0, help="stand-in imperfection severity (0 = clean)")
+    p.add_argument("--coach", default="offline", choices=["offline"], help="coach for the adaptor stage")
+    p.add_argument("--coach-period", type=float, default=0.5, help="seconds between coach queries")
+    p.add_argument("--force-limit", type=float, default=30.0, help="force limit per axis [N]")
+    p.add_argument(
+        "--violation-rate",
+        default="env",
+        choices=["env", "physics"],
+        help="sample rate of the 3-consecutive rule (the other verdict is recorded too)",
+    )
+    p.add_argument("--replan-steps", type=int, default=5, help="env steps each chunk runs open-loop")
+    p.add_argument("--max-steps", type=int, default=None, help="override the task's time limit [env steps]")
+
+
+def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
+    meta = {
+        "compliantvla_version": __version__,
+        "command": " ".join(sys.argv),
+        "policy": "scripted stand-in (privileged sim state, VLA action format)",
+        "severity": args.severity,
+        "coach": args.coach,
+        "force_limit_n": args.force_limit,
+        "violation_rule": "3 consecutive samples",
+        "violation_rate": args.violation_rate,
+        "replan_steps": args.replan_steps,
+        "python": platform.python_version(),
+        "created_unix_s": time.time(),
+    }
+    meta.update(extra or {})
+    return meta
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from compliantvla.evaluation import plots, report
+    from compliantvla.evaluation.metrics import paired_differences, summarize
+    from compliantvla.evaluation.runner import EvalConfig, load_trace, run_eval, validate_tasks
+
+    tasks = _tasks(args.tasks)
+    try:
+        validate_tasks(tasks)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    stages = _tasks(args.stages)
+    cfg = EvalConfig(
+        tasks=tasks,
+        episodes=args.episodes,
+        seed=args.seed,
+        stages=stages,
+        severity=args.severity,
+        coach=args.coach,
+        workers=args.workers,
+        protocol=_protocol(args),
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    total = len(tasks) * len(stages) * args.episodes
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn("[bold]eval"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.description}"),
+    ) as prog:
+        bar = prog.add_task("", total=total)
+
+        def on_episode(rec: dict) -> None:
+            prog.update(
+                bar,
+                advance=1,
+                description=f"{rec['task']} {rec['stage']} seed {rec['seed']}: {rec['outcome']}",
+            )
+
+        records = run_eval(cfg, out, on_episode)
+    wall = time.perf_counter() - t0
+    result = report.write_results(
+        out,
+        records,
+        _meta(args, {"tasks": list(tasks), "episodes": args.episodes, "seed": args.seed, "wall_s": wall}),
+    )
+    summary = summarize(records)
+    report.print_table(summary, paired_differences(records))
+    if not args.no_plots:
+        plot_dir = out / "plots"
+        for task in tasks:
+            traces = {}
+            for stage in stages:
+                p = out / "traces" / f"{task}_{stage}_{args.seed}.npz"
+                if p.exists():
+                    traces[stage] = load_trace(p)
+            plots.plot_task_comparison(task, traces, plot_dir / f"{task}_force_stiffness.png")
+        plots.plot_outcomes(summary, plot_dir / "outcomes.png")
+        print(f"plots: {plot_dir}")
+    print(f"results: {out / report.RESULTS_JSON} ({len(result['episodes'])} episodes, {wall:.0f} s)")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from compliantvla.evaluation import plots, report
+    from compliantvla.evaluation.protocol import run_episode
+    from compliantvla.evaluation.runner import make_coach, make_env, validate_tasks
+    from compliantvla.policies.scripted.registry import stand_in
+
+    try:
+        validate_tasks((args.task,))
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = make_env(args.task, render=args.frames_every > 0)
+    try:
+        policy = stand_in(args.task, args.severity)
+        coach = make_coach(args.coach) if args.stage == "adaptor" else None
+        record, trace, frames = run_episode(env, policy, args.stage, args.seed, coach, _protocol(args))
+    finally:
+        env.close()
+    record["severity"] = args.severity
+    np.savez_compressed(
+        out / "trace.npz", **{k: np.asarray(v, dtype=str if k == "phase" else None) for k, v in trace.items()}
+    )
+    if frames["time_s"]:
+        np.savez_compressed(
+            out / "frames.npz",
+            time_s=np.array(frames["time_s"]),
+            wrist=np.stack(frames["wrist"]),
+            overview=np.stack(frames["overview"]),
+        )
+    (out / "episode.json").write_text(
+        json.dumps(report.to_jsonable({"meta": _meta(args), "episode": record}), indent=2)
+    )
+    plots.plot_trace(
+        trace, out / "force_stiffness.png", f"{args.task} {args.stage} seed {args.seed}: {record['outcome']}"
+    )
+    peak = max(record["peak_force_n"]) if record["peak_force_n"] else float("nan")
+    print(
+        f"{args.task} {args.stage} seed {args.seed}: {record['outcome']} {record['reason']} "
+        f"steps {record['steps']} peak |F| {peak:.1f} N -> {out}"
+    )
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from compliantvla.policies.server import PolicyServer, load_policy_spec
+
+    policy = load_policy_spec(args.policy)
+    key = os.environ.get(args.api_key_env) if args.api_key_env else None
+    server = PolicyServer(policy, host=args.host, port=args.port, api_key=key)
+    print(f"serving {args.policy} on ws://{args.host}:{args.port} (Ctrl-C to stop)")
+    with contextlib.suppress(KeyboardInterrupt):
+        server.serve_forever()
+    return 0
+
+
+def _floats(text: str | None, n: tuple[int, ...]) -> np.ndarray | None:
+    if text is None:
+        return None
+    vals = np.array([float(v) for v in text.split(",")])
+    if vals.size not in n:
+        raise ValueError(f"expected {' or '.join(map(str, n))} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def cmd_coach(args: argparse.Namespace) -> int:
+    from compliantvla.coach.base import CoachInput, ImpedanceRange
+
+    force = _floats(args.force, (3, 6))
+    wrench = np.zeros(6)
+    wrench[: force.size] = force
+    vel = _floats(args.velocity, (3,))
+    motion = _floats(args.motion, (3,))
+    images = {}
+    for key in ("wrist", "overview"):
+        path = getattr(args, key)
+        if path:
+            from PIL import Image
+
+            images[key] = np.asarray(Image.open(path).convert("RGB"))
+    inp = CoachInput(
+        time_s=0.0,
+        instruction=args.instruction,
+        wrench_base_n=wrench,
+        ee_velocity_m_per_s=vel if vel is not None else np.zeros(3),
+        gripper_closed=args.gripper_closed,
+        commanded_motion_m=motion if motion is not None else np.zeros(3),
+        impedance_range=ImpedanceRange(args.k_min, args.k_max),
+        images=images,
+    )
+    if args.backend == "offline":
+        from compliantvla.coach.rules import RuleCoach
+
+        coach = RuleCoach()
+    else:
+        from compliantvla.coach.vlm import VLMCoach, VLMCoachConfig
+
+        kw = {"model": args.model}
+        if args.base_url:
+            kw["base_url"] = args.base_url
+        coach = VLMCoach(VLMCoachConfig(**kw))
+    t0 = time.perf_counter()
+    advice = coach.advise(inp)
+    latency = time.perf_counter() - t0
+    out = {
+        "phase": advice.phase.value,
+        "stiffness_n_per_m": advice.stiffness_n_per_m.tolist(),
+        "damping_ns_per_m": advice.damping_ns_per_m.tolist(),
+        "reason": advice.reason,
+        "latency_s": latency,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        k, d = out["stiffness_n_per_m"], out["damping_ns_per_m"]
+        print(
+            f"phase {out['phase']}\nK [N/m]   {k[0]:.0f} {k[1]:.0f} {k[2]:.0f}\n"
+            f"D [N s/m] {d[0]:.0f} {d[1]:.0f} {d[2]:.0f}\n"
+            f"reason    {out['reason']}\nlatency   {latency:.3f} s"
+        )
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from compliantvla.evaluation import plots, report
+    from compliantvla.evaluation.runner import load_trace
+
+    src = Path(args.results)
+    if (src / "trace.npz").exists():
+        plots.plot_trace(load_trace(src / "trace.npz"), src / "force_stiffness.png", src.name)
+        print(src / "force_stiffness.png")
+        return 0
+    res = report.load_results(src)
+    plots.plot_outcomes(res["summary"], src / "plots" / "outcomes.png")
+    for task in dict.fromkeys(r["task"] for r in res["episodes"]):
+        seed = min(r["seed"] for r in res["episodes"] if r["task"] == task)
+        traces = {
+            s: load_trace(p)
+            for s in ("baseline", "adaptor")
+            if (p := src / "traces" / f"{task}_{s}_{seed}.npz").exists()
+        }
+        plots.plot_task_comparison(task, traces, src / "plots" / f"{task}_force_stiffness.png")
+    print(src / "plots")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from compliantvla.bench import run_tick_benchmark
+
+    run_tick_benchmark(ticks=args.ticks)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="compliantvla", description=__doc__)
+    ap.add_argument("--version", action="version", version=__version__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("eval", help="two-stage evaluation: baseline controller vs. adaptor, paired seeds")
+    p.add_argument("--tasks", default="R1,R2", help="comma-separated task ids")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seed .. seed+N-1")
+    p.add_argument("--stages", default="baseline,adaptor")
+    p.add_argument("--out", default="runs/eval")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    p.add_argument("--no-plots", action="store_true")
+    _add_protocol_args(p)
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("run", help="one episode with its time series, plot and camera frames")
+    p.add_argument("--task", required=True)
+    p.add_argument("--stage", default="adaptor", choices=["baseline", "adaptor"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/episode")
+    p.add_argument(
+        "--frames-every", type=int, default=10, help="save camera frames every k env steps (0: none)"
+    )
+    _add_protocol_args(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("serve", help="serve a policy over the openpi websocket protocol")
+    p.add_argument("--policy", required=True, help="replay:PATH or MODULE:FACTORY")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--api-key-env", default=None, help="environment variable holding the API key to require")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("coach", help="ask a coach once about one observation")
+    p.add_argument("--backend", default="offline", choices=["offline", "openai"])
+    p.add_argument("--base-url", default=None)
+    p.add_argument("--model", default="gpt-4o-mini")
+    p.add_argument("--instruction", required=True)
+    p.add_argument("--wrist", default=None)
+    p.add_argument("--overview", default=None)
+    p.add_argument("--force", required=True, help="FX,FY,FZ[,TX,TY,TZ] in N (and Nm)")
+    p.add_argument("--velocity", default=None, help="VX,VY,VZ in m/s")
+    p.add_argument("--motion", default=None, help="commanded motion over one env step DX,DY,DZ in m")
+    p.add_argument("--gripper-closed", action="store_true")
+    p.add_argument("--k-min", type=float, default=300.0)
+    p.add_argument("--k-max", type=float, default=1500.0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_coach)
+
+    p = sub.add_parser("plot", help="redraw plots from a results folder or an episode folder")
+    p.add_argument("results")
+    p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("bench", help="VIC tick vs. mj_step timing on the R2 scene")
+    p.add_argument("--ticks", type=int, default=5000)
+    p.set_defaults(func=cmd_bench)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

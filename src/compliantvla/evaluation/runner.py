@@ -1,0 +1,128 @@
+"""Runs the two-stage protocol over tasks x seeds x stages, locally in a process pool.
+
+Each job is one (task, stage, seeds) block run in one process with one env instance, so the
+simulator is built once per block. Results come back as plain dicts; traces of every episode are
+written to ``out/traces/<task>_<stage>_<seed>.npz``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from compliantvla.evaluation.protocol import STAGES, ProtocolConfig, run_episode
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation: which tasks, seeds, stages, policy, coach and protocol settings."""
+
+    tasks: tuple[str, ...] = ("R1", "R2")
+    episodes: int = 10
+    seed: int = 0
+    stages: tuple[str, ...] = STAGES
+    severity: float = 1.0
+    coach: str = "offline"
+    workers: int = 1
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.seed, self.seed + self.episodes))
+
+
+def make_env(task_id: str, render: bool = False):
+    """The env for a task id (our MuJoCo scenes; LIBERO and ManiSkill plug in here)."""
+    from compliantvla.envs.mujoco.tasks import TASKS
+
+    try:
+        cls = TASKS[task_id]
+    except KeyError:
+        raise ValueError(f"unknown task {task_id!r}; known tasks: {', '.join(sorted(TASKS))}") from None
+    return cls(render=render)
+
+
+def make_coach(name: str):
+    """The coach for ``--coach`` (``offline`` here; the VLM coach is built by the CLI from its flags)."""
+    if name == "offline":
+        from compliantvla.coach.rules import RuleCoach
+
+        return RuleCoach()
+    raise ValueError(f"unknown coach {name!r}; expected 'offline'")
+
+
+def validate_tasks(tasks: tuple[str, ...]) -> None:
+    from compliantvla.envs.mujoco.tasks import TASKS
+
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ValueError(f"unknown task(s) {', '.join(unknown)}; known tasks: {', '.join(sorted(TASKS))}")
+
+
+def _run_block(task: str, stage: str, seeds: list[int], cfg: EvalConfig, trace_dir: str | None) -> list[dict]:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from compliantvla.policies.scripted.registry import stand_in
+
+    env = make_env(task, render=cfg.protocol.frame_every_steps > 0)
+    out = []
+    try:
+        for seed in seeds:
+            policy = stand_in(task, cfg.severity)
+            coach = make_coach(cfg.coach) if stage == "adaptor" else None
+            record, trace, _ = run_episode(env, policy, stage, seed, coach, cfg.protocol)
+            record["severity"] = cfg.severity
+            if trace_dir:
+                np.savez_compressed(
+                    Path(trace_dir) / f"{task}_{stage}_{seed}.npz",
+                    **{k: np.asarray(v, dtype=str if k == "phase" else None) for k, v in trace.items()},
+                )
+            out.append(record)
+    finally:
+        env.close()
+    return out
+
+
+def load_trace(path: str | os.PathLike) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def run_eval(
+    cfg: EvalConfig,
+    out_dir: str | os.PathLike | None = None,
+    on_episode: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Run every (task, stage, seed) episode; returns the records in task, seed, stage order."""
+    validate_tasks(cfg.tasks)
+    trace_dir = None
+    if out_dir is not None:
+        trace_dir = str(Path(out_dir) / "traces")
+        Path(trace_dir).mkdir(parents=True, exist_ok=True)
+    seeds = cfg.seeds
+    n_chunks = max(1, min(cfg.workers, len(seeds)))
+    blocks = [(t, s, seeds[i::n_chunks]) for t in cfg.tasks for s in cfg.stages for i in range(n_chunks)]
+    records: list[dict] = []
+    if cfg.workers <= 1:
+        for task, stage, block in blocks:
+            for seed in block:
+                recs = _run_block(task, stage, [seed], cfg, trace_dir)
+                records.extend(recs)
+                if on_episode:
+                    on_episode(recs[0])
+    else:
+        # One seed per job keeps the progress bar live; envs are rebuilt per job (~0.3 s).
+        with ProcessPoolExecutor(max_workers=cfg.workers) as pool:
+            futs = [pool.submit(_run_block, t, s, [seed], cfg, trace_dir) for t, s, b in blocks for seed in b]
+            for fut in as_completed(futs):
+                recs = fut.result()
+                records.extend(recs)
+                if on_episode:
+                    on_episode(recs[0])
+    order = {t: i for i, t in enumerate(cfg.tasks)}
+    records.sort(key=lambda r: (order[r["task"]], r["seed"], STAGES.index(r["stage"])))
+    return records

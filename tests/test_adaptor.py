@@ -1,0 +1,122 @@
+"""The adaptor never waits for its coach: a coach that takes 2 s per reply does not slow the loop."""
+
+import time
+
+import numpy as np
+import pytest
+
+from compliantvla.adaptor import Adaptor, AdaptorConfig
+from compliantvla.coach.base import Advice, CoachInput, ImpedanceRange, Phase
+from compliantvla.coach.runner import CoachRunner
+from compliantvla.envs.mujoco.r2_wipe import WipeBoard
+from compliantvla.evaluation.protocol import ProtocolConfig, run_episode
+from compliantvla.policies.scripted.registry import stand_in
+
+
+class SleepyCoach:
+    name = "sleepy"
+    needs_images = False
+
+    def __init__(self, sleep_s=2.0, k=(444.0, 555.0, 333.0)):
+        self.sleep_s = sleep_s
+        self.k = np.array(k)
+        self.calls = 0
+
+    def advise(self, inp):
+        self.calls += 1
+        time.sleep(self.sleep_s)
+        return Advice(Phase.CONTACT, self.k, 0.15 * self.k, "slow advice", self.name)
+
+
+class BrokenCoach:
+    name = "broken"
+    needs_images = False
+
+    def advise(self, inp):
+        raise RuntimeError("model replied nonsense")
+
+
+def make_input(t=0.0):
+    return CoachInput(t, "wipe", np.zeros(6), np.zeros(3), False, np.zeros(3), ImpedanceRange(300, 1500))
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = WipeBoard(render=False)
+    yield e
+    e.close()
+
+
+def test_slow_coach_does_not_block_the_control_loop(env):
+    """Same episode with an instant coach and a 2 s coach: equal env-step rate, stale advice used."""
+    cfg = ProtocolConfig(max_env_steps=60)
+    rec_fast, _, _ = run_episode(env, stand_in("R2", 1.0), "adaptor", 0, None, cfg)
+    slow = SleepyCoach(2.0)
+    t0 = time.perf_counter()
+    rec_slow, trace, _ = run_episode(env, stand_in("R2", 1.0), "adaptor", 0, slow, cfg)
+    wall = time.perf_counter() - t0
+    # 60 env steps = 3 s of sim time; with the coach blocking it would take >= 2 s per query.
+    assert wall < max(1.5, 3 * rec_fast["wall_s"])
+    assert rec_slow["steps"] == 60
+    stats = rec_slow["coach_stats"]
+    assert stats["requests"] == 1 and stats["replies"] == 0  # one in flight, never a second
+    # the loop ran on the fallback's advice meanwhile (the grace period passed without a reply)
+    assert stats["fallback_polls"] > 0
+    assert set(trace["phase"]) <= {p.value for p in Phase}
+
+
+def test_runner_serves_stale_advice_then_the_slow_reply():
+    slow = SleepyCoach(0.3)
+    runner = CoachRunner(slow, fallback=None, period_s=0.5, timeout_s=5.0, grace_s=10.0, min_latency_s=0.0)
+    assert runner.maybe_request(0.0, make_input)
+    assert not runner.maybe_request(0.6, make_input)  # at most one in flight
+    t0 = time.perf_counter()
+    runner.poll(0.1)
+    assert time.perf_counter() - t0 < 0.05 and runner.latest is None  # poll never waits
+    time.sleep(0.45)
+    runner.poll(0.7)
+    assert runner.latest is not None and runner.latest.source == "sleepy"
+    assert runner.advice_age_s(1.7) == pytest.approx(1.7)
+    advice, fallback = runner.current(1.7, make_input)
+    assert advice is runner.latest and not fallback
+
+
+def test_runner_times_out_counts_failures_and_falls_back():
+    from compliantvla.coach.rules import RuleCoach
+
+    runner = CoachRunner(
+        SleepyCoach(1.0), fallback=RuleCoach(), period_s=0.1, timeout_s=0.1, grace_s=0.5, min_latency_s=0.0
+    )
+    runner.maybe_request(0.0, make_input)
+    time.sleep(0.15)
+    runner.poll(0.2)
+    assert runner.stats.timeouts == 1
+    advice, fallback = runner.current(1.0, make_input)
+    assert fallback and advice.source.startswith("fallback:")
+    broken = CoachRunner(BrokenCoach(), fallback=RuleCoach(), min_latency_s=0.0)
+    broken.maybe_request(0.0, make_input)
+    time.sleep(0.05)
+    broken.poll(0.1)
+    assert broken.stats.failures == {"RuntimeError": 1}
+
+
+def test_adaptor_gain_pipeline(env):
+    """Filtered coach K times alpha, damping from Lambda, clamping of absurd advice."""
+    env.reset(0)
+    s = env.robot_state()
+    ad = Adaptor(SleepyCoach(0.0, k=(1e9, 500.0, 500.0)), ImpedanceRange(300, 1500), AdaptorConfig())
+    ad.reset(s, make_input)
+    ad.set_action(s, np.zeros(7))
+    ad._k_coach = ad._clamp(np.array([1e9, 500.0, 500.0]))
+    assert ad.clamp_events == 1 and ad._k_coach[0] == 3000.0
+    k_before = ad._k_filter.value.copy()
+    ad.tick(s)
+    assert np.allclose(ad._k_filter.value, k_before + 0.005 * (ad._k_coach - k_before))
+    s.wrench_base_n[:3] = [0.0, 0.0, 30.0]  # at the limit on z: alpha_z drops to 0.2 at once
+    tau = ad.tick(s)
+    assert ad.alpha[2] == pytest.approx(0.2) and ad.alpha[0] == 1.0
+    assert ad.k_final[2] == pytest.approx(0.2 * ad._k_filter.value[2])
+    m_eff = np.diag(ad.controller.last_lambda)[:3]
+    assert np.allclose(ad.gains.damping_ns_per_m, 2 * 0.7 * np.sqrt(ad.k_final * m_eff))
+    assert np.allclose(ad.gains.rot_stiffness_nm_per_rad, 0.15 * ad.k_final)
+    assert np.all(np.isfinite(tau))
