@@ -67,14 +67,10 @@ def run_tick_benchmark(ticks: int = 5000, seed: int = 0) -> dict:
         "realtime_factor": float(1e-3 / np.median(tick_s + step_s + state_s)),
     }
     print(f"R2 scene, {ticks} ticks, OPENBLAS_NUM_THREADS={res['openblas_threads']}")
-    print(
     print(f"  VIC tick (adaptor gains + law): median {res['vic_tick_median_us']:.0f} us,", end="")
     print(f" p99 {res['vic_tick_p99_us']:.0f} us")
-    )
-    print(
     print(f"  mj_step (step2 + step1):        median {res['mj_step_median_us']:.0f} us,", end="")
     print(f" p99 {res['mj_step_p99_us']:.0f} us")
-    )
     print(f"  state read (J, M, wrench):      median {res['state_read_median_us']:.0f} us")
     print(f"  ratio VIC tick / mj_step:       {res['ratio_vic_over_mj_step']:.2f}")
     print(f"  whole tick vs 1 ms budget:      {res['realtime_factor']:.1f}x real time")
