@@ -35,13 +35,30 @@ def test_phases_from_synthetic_signals():
 
 def test_phase_hierarchy_of_stiffness():
     c = RuleCoach()
-    k = {}
-    for ph in Phase:
-        k[ph] = c.stiffness(ph, inp(motion=(0, 0, 0)))
+    k = {ph: c.stiffness(ph, inp(force=(0, 0, -8.0), motion=(0, 0, 0))) for ph in Phase}
     assert k[Phase.FREE_MOTION].min() > k[Phase.APPROACHING].max()
     assert np.allclose(k[Phase.APPROACHING], k[Phase.RETREAT])
-    assert k[Phase.APPROACHING].min() > k[Phase.CONTACT].max()
+    # Contact: the normal (z, where the force is) is the most compliant; tangential at Approaching level.
+    assert k[Phase.CONTACT][2] == RANGE.min_n_per_m < k[Phase.APPROACHING].min()
+    assert np.allclose(k[Phase.CONTACT][:2], k[Phase.APPROACHING][:2])
+    assert k[Phase.CONTACT].mean() < k[Phase.APPROACHING].mean() < k[Phase.FREE_MOTION].mean()
     assert np.all(k[Phase.FREE_MOTION] <= RANGE.max_n_per_m) and np.all(k[Phase.CONTACT] >= RANGE.min_n_per_m)
+
+
+def test_contact_is_held_while_the_motion_keeps_to_the_surface():
+    c = RuleCoach()
+    assert c.advise(inp(0.0, force=(0, 0, 8.0), motion=(0.01, 0, 0))).phase is Phase.CONTACT
+    # the pad skipped off the board for an instant: still Contact, normal axis still compliant
+    a = c.advise(inp(0.5, force=(0, 0, 0.2), motion=(0.01, 0, 0)))
+    assert a.phase is Phase.CONTACT and a.stiffness_n_per_m[2] == RANGE.min_n_per_m
+    assert c.advise(inp(1.8, force=(0, 0, 0.0), motion=(0.02, 0, 0))).phase is Phase.FREE_MOTION
+
+
+def test_force_peak_since_last_query_counts_as_evidence():
+    c = RuleCoach()
+    i = inp(0.0, force=(0, 0, 0.5), motion=(0.02, 0, 0))
+    i.extra["force_peak_n"] = np.array([0.0, 0.0, 12.0])
+    assert c.advise(i).phase is Phase.CONTACT
 
 
 def test_motion_axis_rule_and_contact_normal():

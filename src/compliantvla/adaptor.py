@@ -96,6 +96,8 @@ class Adaptor:
         self.k_final = self._k_coach.copy()
         self.tank = imp.EnergyTank()
         self.gains = Gains()
+        self._force_peak = np.zeros(3)  # largest-|F| sample since the last coach input (for the coach)
+        self._force_peak_sq = 0.0
 
     # --- episode and env-step rate ---------------------------------------------------------
 
@@ -125,8 +127,19 @@ class Adaptor:
         self.target_rot_base = rotvec_to_mat(ROTATION_SCALE_RAD * a[3:6]) @ state.tcp_rot_base
         self.gripper = float(a[6])
 
+    def _with_force_peak(self, make_input: Callable[[], CoachInput]) -> Callable[[], CoachInput]:
+        def build() -> CoachInput:
+            inp = make_input()
+            inp.extra["force_peak_n"] = self._force_peak.copy()
+            self._force_peak[:] = 0.0
+            self._force_peak_sq = 0.0
+            return inp
+
+        return build
+
     def on_env_step(self, time_s: float, make_input: Callable[[], CoachInput]) -> None:
         """Collect finished coach replies, schedule the next request, pick the advice to follow."""
+        make_input = self._with_force_peak(make_input)
         self.runner.poll(time_s)
         self.runner.maybe_request(time_s, make_input)
         advice, fallback = self.runner.current(time_s, make_input)
@@ -152,6 +165,11 @@ class Adaptor:
     def tick(self, state: RobotState) -> np.ndarray:
         """Joint torques for this physics tick. Pure computation: no I/O, no locks, no waiting."""
         cfg = self.config
+        f = state.wrench_base_n
+        f_sq = f[0] * f[0] + f[1] * f[1] + f[2] * f[2]
+        if f_sq > self._force_peak_sq:  # NaN compares False: never recorded
+            self._force_peak_sq = f_sq
+            self._force_peak[:] = f[:3]
         a_raw = imp.alpha_force(
             state.wrench_base_n[:3],
             cfg.alpha_soft_threshold_n,

@@ -2,7 +2,9 @@
 
 Phase (from the wrench, EE velocity, gripper state and the commanded motion):
 
-- ``Contact``: |F| >= ``contact_n`` (3 N).
+- ``Contact``: |F| >= ``contact_n`` (3 N), judged on the larger of the instantaneous wrench and the
+  peak since the last query; or a contact within ``contact_hold_s`` (1 s) while the commanded
+  motion does not lead away from it (a wiping stroke skipping over the surface stays in Contact).
 - ``Retreat``: no contact now, a contact within the last ``retreat_window_s`` and the commanded
   motion points away from it (along the last contact force, which pushes the hand out of the
   surface), or upward.
@@ -11,10 +13,12 @@ Phase (from the wrench, EE velocity, gripper state and the commanded motion):
 - ``Free_motion``: otherwise.
 
 Stiffness (the paper's hierarchy inside the task's impedance range [k_min, k_max]): Free_motion at
-``phase_fraction["Free_motion"]`` of the range (1.0), Approaching and Retreat at 0.6, Contact at
-0.2. Motion-axis rule: along the primary commanded motion axis K is scaled by
-``motion_axis_scale`` (0.7), the constraint axes by ``constraint_axis_scale`` (1.2); in Contact the
-contact-normal axis (largest |F| component) is set to the range minimum. Where the task's
+``phase_fraction["Free_motion"]`` of the range (1.0), Approaching and Retreat at 0.6; in Contact
+the contact-normal axis (largest |F| component) goes to the range minimum and the tangential axes
+stay at the Approaching level (with our policies' targets relative to the current pose, a soft
+tangential axis cannot follow a wiping stroke against friction: measured, R2 timed out at 75 %
+cleaned with all axes at 0.2). Motion-axis rule: along the primary commanded motion axis K is
+scaled by ``motion_axis_scale`` (0.85), the constraint axes by ``constraint_axis_scale`` (1.2). Where the task's
 ``motion_axis_role`` (``CoachInput.extra``) is "transmit" (the motion itself pushes, e.g. a heavy
 box), the motion axis keeps its stiffness and in Contact goes to the range maximum (alpha_force still
 bounds the force), and the strongest other force axis becomes the compliant one. D = ``damping_ratio`` (15 %)
@@ -45,7 +49,8 @@ class RuleCoach:
     touch_n: float = 1.0
     approach_speed_m_per_s: float = 0.15
     retreat_window_s: float = 2.0
-    motion_axis_scale: float = 0.7
+    contact_hold_s: float = 1.0
+    motion_axis_scale: float = 0.85
     constraint_axis_scale: float = 1.2
     damping_ratio: float = 0.15
     env_step_s: float = 0.05
@@ -59,8 +64,20 @@ class RuleCoach:
         self._last_contact_time_s = None
         self._last_contact_dir = np.zeros(3)
 
-    def phase(self, inp: CoachInput) -> tuple[Phase, str]:
+    def force_evidence(self, inp: CoachInput) -> np.ndarray:
+        """The force to judge contact by: the instantaneous wrench or, if larger, the peak since the
+        last query (``extra["force_peak_n"]``, kept by the adaptor at every tick), so a chattering
+        contact is not missed by a 2 Hz sample."""
         f = np.nan_to_num(np.asarray(inp.wrench_base_n[:3], dtype=float), nan=0.0)
+        peak = inp.extra.get("force_peak_n")
+        if peak is not None:
+            p = np.nan_to_num(np.asarray(peak, dtype=float)[:3], nan=0.0)
+            if np.linalg.norm(p) > np.linalg.norm(f):
+                return p
+        return f
+
+    def phase(self, inp: CoachInput) -> tuple[Phase, str]:
+        f = self.force_evidence(inp)
         fn = float(np.linalg.norm(f))
         motion = np.asarray(inp.commanded_motion_m, dtype=float)
         speed = float(np.linalg.norm(motion)) / self.env_step_s
@@ -68,14 +85,14 @@ class RuleCoach:
             self._last_contact_time_s = inp.time_s
             self._last_contact_dir = f / fn
             return Phase.CONTACT, f"|F| = {fn:.1f} N >= {self.contact_n:.0f} N"
-        recent = (
-            self._last_contact_time_s is not None
-            and inp.time_s - self._last_contact_time_s <= self.retreat_window_s
-        )
-        if recent and speed > 1e-3:
-            away = float(motion @ self._last_contact_dir) / (np.linalg.norm(motion) + 1e-12)
-            if away > 0.3 or motion[2] > 0.5 * np.linalg.norm(motion):
+        since = None if self._last_contact_time_s is None else inp.time_s - self._last_contact_time_s
+        if since is not None and since <= self.retreat_window_s:
+            norm = float(np.linalg.norm(motion))
+            away = float(motion @ self._last_contact_dir) / (norm + 1e-12) if norm > 1e-6 else 0.0
+            if speed > 1e-3 and (away > 0.3 or motion[2] > 0.5 * norm):
                 return Phase.RETREAT, "contact ended; commanded motion leads away from it"
+            if since <= self.contact_hold_s:
+                return Phase.CONTACT, f"contact {since:.1f} s ago and the motion keeps to the surface"
         if fn > self.touch_n:
             return Phase.APPROACHING, f"light force {fn:.1f} N"
         if speed < self.approach_speed_m_per_s:
@@ -85,7 +102,11 @@ class RuleCoach:
 
     def stiffness(self, phase: Phase, inp: CoachInput) -> np.ndarray:
         rng = inp.impedance_range
-        k = np.full(3, rng.lerp(self.phase_fraction[phase]))
+        # In Contact only the contact normal needs the lowest stiffness (it sets the force); the
+        # tangential axes stay at the Approaching level so a stroke along the surface can still
+        # follow the policy's targets against friction.
+        level = Phase.APPROACHING if phase is Phase.CONTACT else phase
+        k = np.full(3, rng.lerp(self.phase_fraction[level]))
         motion = np.asarray(inp.commanded_motion_m, dtype=float)
         transmit = inp.extra.get("motion_axis_role") == "transmit"
         primary = int(np.argmax(np.abs(motion))) if np.linalg.norm(motion) > 1e-4 else None
@@ -94,7 +115,9 @@ class RuleCoach:
             scale[primary] = 1.0 if transmit else self.motion_axis_scale
             k = k * scale
         if phase is Phase.CONTACT:
-            f = np.nan_to_num(np.asarray(inp.wrench_base_n[:3], dtype=float), nan=0.0)
+            f = self.force_evidence(inp)
+            if np.linalg.norm(f) < self.touch_n:  # held contact: the last contact direction
+                f = self._last_contact_dir.copy()
             if transmit and primary is not None:
                 # The motion pushes the object: keep it stiff (alpha_force bounds the force) and make
                 # the strongest other axis (usually the table normal) the compliant one.
