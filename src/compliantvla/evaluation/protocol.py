@@ -21,6 +21,7 @@ import numpy as np
 
 from compliantvla.adaptor import Adaptor, AdaptorConfig
 from compliantvla.coach.base import Coach, CoachInput
+from compliantvla.controller import mat_to_quat, quat_log
 from compliantvla.envs.base import Env
 from compliantvla.policies.base import Policy, PolicyError
 from compliantvla.safety import ForceMonitor
@@ -50,6 +51,7 @@ def _trace_buffers(n: int) -> dict[str, Any]:
         "damping_ns_per_m": np.zeros((n, 3)),
         "alpha": np.ones((n, 3)),
         "ee_pos_m": np.zeros((n, 3)),
+        "ee_rotvec_rad": np.zeros((n, 3)),  # TCP orientation, axis-angle in the base frame
         "target_pos_m": np.zeros((n, 3)),
         "gripper": np.zeros(n),
         "phase": np.array([""] * n, dtype=object),
@@ -141,6 +143,7 @@ def run_episode(
             tr["time_s"][step] = s.time_s
             tr["wrench_n"][step] = s.wrench_base_n
             tr["ee_pos_m"][step] = s.tcp_pos_base_m
+            tr["ee_rotvec_rad"][step] = quat_log(mat_to_quat(s.tcp_rot_base))
             tr["gripper"][step] = float(action[6])
             if adaptor is not None:
                 tr["stiffness_n_per_m"][step] = adaptor.k_final

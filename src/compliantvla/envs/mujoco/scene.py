@@ -139,10 +139,9 @@ class FrankaScene:
             friction=[0.4, 0.005, 0.0001],
             material="table_mat",
         )
-        eye = np.array([1.45, -0.55, 0.75])
-        wb.add_camera(
-            name="overview", pos=eye.tolist(), xyaxes=look_at_xyaxes(eye, np.array([0.55, 0, 0.05])), fovy=50
-        )
+        eye = np.array([1.5, -0.7, 0.95])
+        target = np.array([0.38, 0.0, 0.18])
+        wb.add_camera(name="overview", pos=eye.tolist(), xyaxes=look_at_xyaxes(eye, target), fovy=55)
 
     def build(self, spec: mujoco.MjSpec) -> None:
         """Add the task's bodies to ``spec`` (called once, before compiling)."""
