@@ -76,7 +76,18 @@ def test_transmit_role_keeps_the_push_axis_stiff():
     a = c.advise(inp(force=(-12.0, 0, 4.0), motion=(0.01, 0, 0), role="transmit"))
     assert a.phase is Phase.CONTACT
     assert a.stiffness_n_per_m[0] == RANGE.max_n_per_m
+    assert a.stiffness_n_per_m[2] > RANGE.min_n_per_m  # no soft vertical axis to ride up the face
+    # a vertical motion never "transmits": pressing down onto the table keeps the normal compliant
+    c.reset()
+    a = c.advise(inp(force=(0, 0, 20.0), motion=(0, 0, -0.01), role="transmit"))
     assert a.stiffness_n_per_m[2] == RANGE.min_n_per_m
+
+
+def test_primary_axis_has_hysteresis():
+    c = RuleCoach()
+    assert c.primary_axis(np.array([0.01, 0.0, -0.008])) == 0
+    assert c.primary_axis(np.array([0.009, 0.0, -0.01])) == 0  # z not 1.5x larger: stays x
+    assert c.primary_axis(np.array([0.002, 0.0, -0.01])) == 2
 
 
 def test_nan_force_does_not_crash_and_advice_validates():

@@ -96,8 +96,13 @@ class Adaptor:
         self.k_final = self._k_coach.copy()
         self.tank = imp.EnergyTank()
         self.gains = Gains()
-        self._force_peak = np.zeros(3)  # largest-|F| sample since the last coach input (for the coach)
+        # Largest low-passed |F| since the last coach input, for the coach's contact evidence. The
+        # 20 ms low-pass keeps the hand's own inertial load (the sensor carries the hand: ~0.8 kg
+        # times a few m/s^2 when the arm starts or stops) from reading as contact.
+        self._force_peak = np.zeros(3)
         self._force_peak_sq = 0.0
+        self._force_lp = np.zeros(3)
+        self._force_lp_coef = imp.FirstOrderFilter.coefficient_for(0.02, cfg.physics_period_s)
 
     # --- episode and env-step rate ---------------------------------------------------------
 
@@ -118,6 +123,9 @@ class Adaptor:
         self.alpha = np.ones(3)
         self.k_final = self._k_coach.copy()
         self.tank = imp.EnergyTank()
+        self._force_peak[:] = 0.0
+        self._force_peak_sq = 0.0
+        self._force_lp[:] = 0.0
 
     def set_action(self, state: RobotState, action: np.ndarray) -> None:
         """One action row -> Cartesian target relative to the current TCP pose (robosuite OSC convention)."""
@@ -166,10 +174,13 @@ class Adaptor:
         """Joint torques for this physics tick. Pure computation: no I/O, no locks, no waiting."""
         cfg = self.config
         f = state.wrench_base_n
-        f_sq = f[0] * f[0] + f[1] * f[1] + f[2] * f[2]
-        if f_sq > self._force_peak_sq:  # NaN compares False: never recorded
-            self._force_peak_sq = f_sq
-            self._force_peak[:] = f[:3]
+        if abs(f[0]) + abs(f[1]) + abs(f[2]) < 1e9:  # skip non-finite samples (NaN compares False)
+            lp = self._force_lp
+            lp += self._force_lp_coef * (f[:3] - lp)
+            f_sq = lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]
+            if f_sq > self._force_peak_sq:
+                self._force_peak_sq = f_sq
+                self._force_peak[:] = lp
         a_raw = imp.alpha_force(
             state.wrench_base_n[:3],
             cfg.alpha_soft_threshold_n,

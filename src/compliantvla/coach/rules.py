@@ -13,16 +13,19 @@ Phase (from the wrench, EE velocity, gripper state and the commanded motion):
 - ``Free_motion``: otherwise.
 
 Stiffness (the paper's hierarchy inside the task's impedance range [k_min, k_max]): Free_motion at
-``phase_fraction["Free_motion"]`` of the range (1.0), Approaching and Retreat at 0.6; in Contact
-the contact-normal axis (largest |F| component) goes to the range minimum and the tangential axes
-stay at the Approaching level (with our policies' targets relative to the current pose, a soft
-tangential axis cannot follow a wiping stroke against friction: measured, R2 timed out at 75 %
-cleaned with all axes at 0.2). Motion-axis rule: along the primary commanded motion axis K is
-scaled by ``motion_axis_scale`` (0.85), the constraint axes by ``constraint_axis_scale`` (1.2). Where the task's
-``motion_axis_role`` (``CoachInput.extra``) is "transmit" (the motion itself pushes, e.g. a heavy
-box), the motion axis keeps its stiffness and in Contact goes to the range maximum (alpha_force still
-bounds the force), and the strongest other force axis becomes the compliant one. D = ``damping_ratio`` (15 %)
-of K (the paper's 10-20 %; the controller itself uses critical damping from Lambda).
+``phase_fraction["Free_motion"]`` of the range (1.0), Approaching and Retreat at 0.6; in Contact the
+contact-normal axis (largest |F| component) goes to the range minimum and the tangential axes stay
+at the Approaching level (with our policies' targets relative to the current pose, a soft tangential
+axis cannot follow a wiping stroke against friction: measured, R2 timed out at 75 % cleaned with all
+axes at 0.2). Motion-axis rule: along the primary commanded motion axis K is scaled by
+``motion_axis_scale`` (0.85), the constraint axes by ``constraint_axis_scale`` (1.2). Where the
+task's ``motion_axis_role`` (``CoachInput.extra``) is "transmit" (the horizontal motion itself
+pushes, e.g. a heavy box), a horizontal primary axis keeps its stiffness and in Contact goes to the
+range maximum; the other axes keep their level (a soft vertical axis lets the pusher ride up the
+face it pushes: measured 1-2 cm at 800 N/m) and alpha_force bounds every axis's force. The primary
+axis has hysteresis (another axis must exceed it by ``primary_switch_ratio``) so advice does not
+flip between axes with equal commanded motion. D = ``damping_ratio`` (15 %) of K (the paper's 10-20
+%; the controller itself uses critical damping from Lambda).
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ class RuleCoach:
     approach_speed_m_per_s: float = 0.15
     retreat_window_s: float = 2.0
     contact_hold_s: float = 1.0
+    primary_switch_ratio: float = 1.5
     motion_axis_scale: float = 0.85
     constraint_axis_scale: float = 1.2
     damping_ratio: float = 0.15
@@ -59,10 +63,12 @@ class RuleCoach:
     needs_images: bool = False
     _last_contact_time_s: float | None = None
     _last_contact_dir: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    _primary: int | None = None
 
     def reset(self) -> None:
         self._last_contact_time_s = None
         self._last_contact_dir = np.zeros(3)
+        self._primary = None
 
     def force_evidence(self, inp: CoachInput) -> np.ndarray:
         """The force to judge contact by: the instantaneous wrench or, if larger, the peak since the
@@ -108,8 +114,8 @@ class RuleCoach:
         level = Phase.APPROACHING if phase is Phase.CONTACT else phase
         k = np.full(3, rng.lerp(self.phase_fraction[level]))
         motion = np.asarray(inp.commanded_motion_m, dtype=float)
-        transmit = inp.extra.get("motion_axis_role") == "transmit"
-        primary = int(np.argmax(np.abs(motion))) if np.linalg.norm(motion) > 1e-4 else None
+        primary = self.primary_axis(motion)
+        transmit = inp.extra.get("motion_axis_role") == "transmit" and primary in (0, 1)
         if primary is not None:
             scale = np.full(3, self.constraint_axis_scale)
             scale[primary] = 1.0 if transmit else self.motion_axis_scale
@@ -118,13 +124,23 @@ class RuleCoach:
             f = self.force_evidence(inp)
             if np.linalg.norm(f) < self.touch_n:  # held contact: the last contact direction
                 f = self._last_contact_dir.copy()
-            if transmit and primary is not None:
-                # The motion pushes the object: keep it stiff (alpha_force bounds the force) and make
-                # the strongest other axis (usually the table normal) the compliant one.
-                k[primary] = rng.max_n_per_m
-                f[primary] = 0.0
-            k[int(np.argmax(np.abs(f)))] = rng.min_n_per_m
+            if transmit:
+                k[primary] = rng.max_n_per_m  # the push itself: alpha_force bounds its force
+            else:
+                k[int(np.argmax(np.abs(f)))] = rng.min_n_per_m
         return rng.clip(k)
+
+    def primary_axis(self, motion: np.ndarray) -> int | None:
+        """The axis of the largest commanded motion, with hysteresis; None when not moving."""
+        mag = np.abs(motion)
+        if float(np.linalg.norm(motion)) <= 1e-4:
+            return None
+        best = int(np.argmax(mag))
+        prev = self._primary
+        if prev is not None and mag[best] <= self.primary_switch_ratio * mag[prev]:
+            best = prev
+        self._primary = best
+        return best
 
     def advise(self, inp: CoachInput) -> Advice:
         phase, why = self.phase(inp)

@@ -1,7 +1,8 @@
 """R1: "push the heavy box to the target position" (the paper's real-world pushing task).
 
-A 3 kg box (12 x 12 x 10 cm) rests on the table (friction 0.35 against the table's 0.4: MuJoCo takes the larger, 0.4, so ~12 N to slide it); a target
-region lies 15-20 cm beyond it, away from the robot. Success: the box centre within 2 cm of the
+A 3 kg box (12 x 12 x 10 cm) rests on the table (friction 0.35 against the table's 0.4: MuJoCo takes
+the larger, 0.4, so ~12 N to slide it); a target region lies 15-20 cm beyond it, away from the
+robot, within 0.1 rad of the box face's normal. Success: the box centre within 2 cm of the
 target centre (in the table plane) while upright. Failure: the box tips (its up axis more than 25
 degrees from vertical). The seed randomises the box and target positions.
 """
@@ -40,22 +41,35 @@ class PushBox(FrankaScene):
         spec.add_material(name="target_mat", rgba=[0.1, 0.8, 0.2, 0.6])
         box = spec.worldbody.add_body(name="box", pos=[0.45, 0, TABLE_TOP_Z_M + BOX_HALF_M[2]])
         box.add_freejoint(name="box_free")
-        box.add_geom(name="box_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=BOX_HALF_M.tolist(),
-                     mass=BOX_MASS_KG, friction=[0.35, 0.005, 0.0001], material="box_mat")
+        box.add_geom(
+            name="box_geom",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=BOX_HALF_M.tolist(),
+            mass=BOX_MASS_KG,
+            friction=[0.35, 0.005, 0.0001],
+            material="box_mat",
+        )
         tgt = spec.worldbody.add_body(name="target", pos=[0.62, 0, TABLE_TOP_Z_M + 0.0005], mocap=True)
-        tgt.add_geom(name="target_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[SUCCESS_RADIUS_M * 2, 0.0005, 0],
-                     contype=0, conaffinity=0, material="target_mat")
+        tgt.add_geom(
+            name="target_geom",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            size=[SUCCESS_RADIUS_M * 2, 0.0005, 0],
+            contype=0,
+            conaffinity=0,
+            material="target_mat",
+        )
 
     def reset_task(self, rng: np.random.Generator) -> None:
         m, d = self.model, self.data
         jnt = m.joint("box_free")
         adr = m.jnt_qposadr[jnt.id]
         box_xy = np.array([0.42 + rng.uniform(-0.03, 0.03), rng.uniform(-0.08, 0.08)])
-        yaw = rng.uniform(-0.15, 0.15)
+        yaw = rng.uniform(-0.1, 0.1)
         d.qpos[adr : adr + 3] = [box_xy[0], box_xy[1], TABLE_TOP_Z_M + BOX_HALF_M[2]]
         d.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        # The target lies ahead of the box's far face, within 0.1 rad of its normal.
         dist = rng.uniform(0.15, 0.2)
-        ang = rng.uniform(-0.25, 0.25)
+        ang = yaw + rng.uniform(-0.1, 0.1)
         self._target_xy = box_xy + dist * np.array([np.cos(ang), np.sin(ang)])
         d.mocap_pos[m.body("target").mocapid[0]] = [*self._target_xy, TABLE_TOP_Z_M + 0.0005]
         self._box_body = m.body("box").id
@@ -80,8 +94,13 @@ class PushBox(FrankaScene):
 
     def privileged(self) -> dict:
         pos, rot = self.box_pose()
-        return {"box_pos": pos, "box_rot": rot, "box_half": BOX_HALF_M.copy(), "target_xy": self._target_xy.copy(),
-                "table_z": TABLE_TOP_Z_M}
+        return {
+            "box_pos": pos,
+            "box_rot": rot,
+            "box_half": BOX_HALF_M.copy(),
+            "target_xy": self._target_xy.copy(),
+            "table_z": TABLE_TOP_Z_M,
+        }
 
     def task_metrics(self) -> dict:
         return {"box_error_m": self.box_error_m(), "box_tilt_deg": self._tilt_deg()}

@@ -10,13 +10,14 @@ The imperfection model (``Imperfections``), all scaled by one ``severity`` knob 
 - lateral bias: a per-episode offset of every waypoint in the table plane, N(0, (1 cm * s)^2) per
   axis (VLA grasp and contact points are typically off by a centimetre);
 - action noise: N(0, (0.03 * s)^2) on each translation component of every row (1.5 mm per step);
-- depth overshoot into surfaces: a waypoint on a surface (table, board, box face) is commanded
-  2 cm * s beyond it along the surface normal: a VLA misjudges depth from images and keeps
-  commanding motion after contact, which a stiff controller turns into K * 2 cm of force;
+- depth overshoot into surfaces: at a contact waypoint (table, board, box face) every row
+  commands 2 cm * s beyond the surface along its normal, on top of the policy's own press: a
+  VLA misjudges depth from images and keeps commanding motion after contact, which a stiff
+  controller turns into K * 2 cm of force (2000 N/m: 40 N) while a compliant one does not;
 - open-loop chunks: a chunk of ``horizon`` (10) rows from one observation, executed for
   ``replan_steps`` (5) env steps before the next query (openpi's LIBERO setting);
-- latency: the first ``round(2 * s)`` rows of each new chunk continue the previous chunk (the
-  new inference arrives that many env steps late).
+- latency: each new chunk starts with the previous chunk's next ``round(2 * s)`` rows (the new
+  inference arrives that many env steps late), its own rows shifted behind them.
 
 The magnitudes at severity 1 are judgement, stated so they can be argued with: centimetre-scale
 position and depth errors are what VLAs typically show in contact tasks; they are not fitted to
@@ -26,6 +27,7 @@ data. The headline of an evaluation is the robustness curve over severity, not o
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -69,8 +71,9 @@ class Waypoint:
     """A target the stand-in moves to.
 
     ``pos`` is where the stand-in believes it should go (progress is judged against it);
-    ``surface_normal`` (unit, pointing into the surface) marks a contact waypoint, which is
-    commanded ``overshoot_m`` beyond ``pos``. ``step_m`` is the largest move per env step.
+    ``surface_normal`` (unit, pointing into the surface) marks a contact waypoint: ``pos`` is on the
+    surface and, once there, each row presses ``press_m`` (plus the depth misjudgment) into it.
+    ``step_m`` is the largest move per env step.
     """
 
     pos: np.ndarray
@@ -78,6 +81,7 @@ class Waypoint:
     tol_m: float = 0.005
     gripper: float = 1.0
     surface_normal: np.ndarray | None = None
+    press_m: float = 0.0
     name: str = ""
     max_steps: int = 60
 
@@ -91,6 +95,8 @@ class ScriptedPolicy:
     replan_steps: int = 5
     name: str = "scripted"
     needs_images: bool = False
+    # in-process: the chunk executor calls it synchronously at each chunk boundary (deterministic)
+    is_local: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         self.name = f"{self.name}(severity={self.imperfections.severity:g})"
@@ -113,11 +119,30 @@ class ScriptedPolicy:
     def plan(self, obs) -> list[Waypoint]:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def commanded(self, wp: Waypoint) -> np.ndarray:
-        target = wp.pos + self.bias_m
-        if wp.surface_normal is not None:
-            target = target + self.imperfections.overshoot_m * wp.surface_normal
-        return target
+    def row(self, wp: Waypoint, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One row's move toward ``wp`` from the predicted position; returns (delta, next pred).
+
+        Free waypoints: a straight move of at most ``step_m``. Contact waypoints (``surface_normal``
+        set): the approach along the normal is at most ``step_m`` and the prediction stops at the
+        surface (``pos``); once there, every row also presses ``press_m`` plus the depth
+        misjudgment (``overshoot_m``) into it, as a VLA trained on pressing demonstrations does.
+        A stiff controller turns that press into K * (press + overshoot) of steady force.
+        """
+        to = wp.pos + self.bias_m - pred
+        if wp.surface_normal is None:
+            dist = float(np.linalg.norm(to))
+            delta = to * (wp.step_m / dist) if dist > wp.step_m else to
+            return delta, pred + delta
+        n = wp.surface_normal
+        d_n = float(to @ n)
+        tang = to - d_n * n
+        t = float(np.linalg.norm(tang))
+        if t > wp.step_m:
+            tang = tang * (wp.step_m / t)
+        approach = float(np.clip(d_n, -wp.step_m, wp.step_m))
+        at_surface = d_n - approach <= 1e-4
+        press = wp.press_m + self.imperfections.overshoot_m if at_surface else 0.0
+        return tang + (approach + press) * n, pred + tang + approach * n
 
     # --- chunk generation ----------------------------------------------------------------------
 
@@ -144,11 +169,7 @@ class ScriptedPolicy:
                 rows.append(np.concatenate([np.zeros(3), np.zeros(3), [wp.gripper]]))
                 continue
             wp = waypoints[stage]
-            delta = self.commanded(wp) - pred
-            dist = float(np.linalg.norm(delta))
-            if dist > wp.step_m:
-                delta *= wp.step_m / dist
-            pred = pred + delta
+            delta, pred = self.row(wp, pred)
             if np.linalg.norm(pred - (wp.pos + self.bias_m)) <= wp.tol_m * 0.5 and wp.surface_normal is None:
                 stage += 1
             rot = np.clip(rot_err / ROTATION_SCALE_RAD, -0.2, 0.2)
@@ -157,9 +178,12 @@ class ScriptedPolicy:
         if self.imperfections.noise_sigma:
             actions[:, :3] += self.rng.normal(0.0, self.imperfections.noise_sigma, (self.horizon, 3))
         actions[:, :6] = np.clip(actions[:, :6], -1.0, 1.0)
-        lat = min(self.imperfections.latency, self.horizon)
-        if lat and self._pending is not None:
-            actions[:lat] = self._pending[:lat]
+        lat = min(
+            self.imperfections.latency, self.horizon, 0 if self._pending is None else len(self._pending)
+        )
+        if lat:
+            # The new plan arrives ``lat`` steps late: the old chunk's next rows run first.
+            actions = np.concatenate([self._pending[:lat], actions[: self.horizon - lat]])
         self._pending = actions[self.replan_steps :].copy() if self.replan_steps < self.horizon else None
         self.stage_steps += self.replan_steps
         return ActionChunk(actions, info={"stage": self.stage})

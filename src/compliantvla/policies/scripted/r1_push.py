@@ -1,5 +1,7 @@
-"""Stand-in for R1 (push the heavy box): go behind the box, lower the closed fingers to the table,
-push along the box-to-target line, back off. Closed-loop on the box pose at every chunk."""
+"""Stand-in for R1 (push the heavy box): go behind the box, lower the open fingers to the table,
+push along the box-to-target line with both fingers on the face (two contacts 8 cm apart keep
+the box from spinning, as a point contact would), back off. Closed-loop on the box pose at every
+chunk."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import numpy as np
 from compliantvla.policies.scripted.base import ScriptedPolicy, Waypoint
 
 FINGERTIP_BELOW_TCP_M = 0.009  # finger pads reach this far past the TCP
-FINGER_RADIUS_M = 0.012
+FINGER_RADIUS_M = 0.012  # finger pad thickness along the push
 
 
 @dataclass
@@ -22,6 +24,7 @@ class PushBoxPolicy(ScriptedPolicy):
     def reset(self, seed: int) -> None:
         super().reset(seed)
         self._u2: np.ndarray | None = None
+        self._finished = False
 
     def plan(self, obs) -> list[Waypoint]:
         pv = obs.privileged
@@ -31,23 +34,49 @@ class PushBoxPolicy(ScriptedPolicy):
         to_target = target - box[:2]
         dist = float(np.linalg.norm(to_target))
         if self._u2 is None:
+            # Push direction fixed once, from the first view; the fork of open fingers is turned
+            # across it (yaw about the base z axis) so both fingers meet the face.
             self._u2 = to_target / max(dist, 1e-6)
-        # Steer toward the target while the box is well short of it; never flip the push direction
-        # (a box that slid past the target is not chased around).
-        along = float(to_target @ self._u2)
-        if along > 0.03:
-            self._u2 = to_target / dist
+            yaw = float(np.arctan2(self._u2[1], self._u2[0]))
+            c, s_ = np.cos(yaw), np.sin(yaw)
+            self.home_rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ obs.ee_rot_base
         u2 = self._u2
+        along = float(to_target @ u2)
         u = np.array([u2[0], u2[1], 0.0])
         z_push = pv["table_z"] + FINGERTIP_BELOW_TCP_M + self.clearance_m
         behind = np.array([*(box[:2] - u2 * (half + FINGER_RADIUS_M + 0.05)), z_push])
-        done = along <= 0.008
+        done = along <= 0.008 or dist <= 0.01
         push_goal = np.array([*(target - u2 * (half + FINGER_RADIUS_M)), z_push])
-        return [
-            Waypoint(pos=behind + [0, 0, 0.13], step_m=0.02, tol_m=0.01, name="above"),
-            Waypoint(pos=behind, step_m=0.008, tol_m=0.006, surface_normal=np.array([0, 0, -1.0]), name="descend",
-                     max_steps=40),
-            Waypoint(pos=push_goal if not done else push_goal - 0.02 * u, step_m=self.push_step_m, tol_m=0.004,
-                     surface_normal=u, name="push", max_steps=220),
-            Waypoint(pos=push_goal - 0.06 * u + [0, 0, 0.1], step_m=0.01, tol_m=0.01, name="retreat"),
+        if done:
+            self._finished = True
+        down = np.array([0.0, 0.0, -1.0])
+        open_ = -1.0
+        plan = [
+            Waypoint(
+                pos=behind + np.array([0.0, 0.0, 0.13]), step_m=0.02, tol_m=0.01, gripper=open_, name="above"
+            ),
+            Waypoint(
+                pos=behind,
+                step_m=0.008,
+                tol_m=0.01,
+                gripper=open_,
+                surface_normal=down,
+                name="descend",
+                max_steps=100,
+            ),
+            Waypoint(
+                pos=push_goal,
+                step_m=self.push_step_m,
+                tol_m=0.004,
+                gripper=open_,
+                surface_normal=u,
+                name="push",
+                max_steps=300,
+            ),
+            Waypoint(
+                pos=push_goal - 0.08 * u + [0, 0, 0.1], step_m=0.01, tol_m=0.01, gripper=open_, name="retreat"
+            ),
         ]
+        if self._finished and self.stage == 2:
+            self.stage = 3  # the box is there: stop pushing, back off
+        return plan
