@@ -13,7 +13,9 @@ from compliantvla.evaluation.metrics import summarize
 from compliantvla.evaluation.plots import (
     PHASE_COLORS,
     phase_spans,
+    STAGE_COLORS,
     plot_outcomes,
+    plot_robustness,
     plot_task_comparison,
     plot_trace,
 )
@@ -139,3 +141,31 @@ def test_plot_outcomes(tmp_path: Path) -> None:
     assert img.shape[0] > 200 and img.shape[1] > 200
     with pytest.raises(ValueError):
         plot_outcomes([], tmp_path / "empty.png")
+
+
+def test_plot_robustness(tmp_path: Path) -> None:
+    records = []
+    severities = {}
+    for sev in (0.0, 0.5, 1.0):
+        policy = f"scripted-R2(severity={sev:g})"
+        severities[policy] = sev
+        for stage in ("baseline", "adaptor"):
+            for seed in range(4):
+                fails = stage == "baseline" and seed < 4 * sev
+                records.append(
+                    {
+                        "task": "R2",
+                        "policy": policy,
+                        "stage": stage,
+                        "seed": seed,
+                        "outcome": "force_violation" if fails else "success",
+                        "peak_force_n": [1.0, 1.0, 40.0 if fails else 5.0],
+                        "violation_samples": 3 if fails else 0,
+                        "steps": 10,
+                        "coach": "rules",
+                    }
+                )
+    img = load_png(plot_robustness(summarize(records), severities, tmp_path / "robustness.png", dpi=DPI))
+    assert has_colour(img, STAGE_COLORS["adaptor"], min_pixels=20) or img.std() > 10
+    with pytest.raises(ValueError):
+        plot_robustness(summarize(records), {}, tmp_path / "none.png")

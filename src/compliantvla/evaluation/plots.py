@@ -274,3 +274,49 @@ def plot_outcomes(
     ax_v.set_xticks(x, labels)
     fig.suptitle("Outcomes per task (error bars: Wilson 95%)")
     return _save(fig, path, dpi)
+
+
+def plot_robustness(
+    summary_rows: Sequence[Mapping[str, Any]],
+    severities: Mapping[str, float],
+    path: str | os.PathLike[str],
+    dpi: int = 120,
+) -> Path:
+    """The headline figure: success and force-violation rates against the stand-in's severity.
+
+    One column per task, baseline vs adaptor, Wilson 95% bands. ``severities`` maps each summary
+    row's ``policy`` name to its severity (the policy name carries it, e.g. ``scripted-R1(severity=1)``).
+    """
+    rows = [r for r in summary_rows if r["policy"] in severities]
+    if not rows:
+        raise ValueError("no summary rows with a known severity")
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    fig = Figure(figsize=(4.2 * len(tasks), 5.5), layout="constrained")
+    axes = np.asarray(fig.subplots(2, len(tasks), sharex=True, squeeze=False))
+    for c, task in enumerate(tasks):
+        for stage in ("baseline", "adaptor"):
+            sel = sorted(
+                (r for r in rows if r["task"] == task and r["stage"] == stage),
+                key=lambda r: severities[r["policy"]],
+            )
+            if not sel:
+                continue
+            sev = np.array([severities[r["policy"]] for r in sel])
+            for ax, count_key, rate_key in (
+                (axes[0, c], "successes", "success_rate"),
+                (axes[1, c], "force_violation_count", "force_violation_rate"),
+            ):
+                rate = np.array([r[rate_key] for r in sel])
+                ci = np.array([wilson_interval(int(r[count_key]), int(r["episodes"])) for r in sel])
+                ax.plot(sev, rate, "o-", color=STAGE_COLORS[stage], label=stage)
+                ax.fill_between(sev, ci[:, 0], ci[:, 1], color=STAGE_COLORS[stage], alpha=0.15)
+        axes[0, c].set_title(task)
+        axes[1, c].set_xlabel("stand-in severity (0 = clean)")
+        for ax in axes[:, c]:
+            ax.set_ylim(-0.02, 1.05)
+            ax.grid(True, alpha=0.3)
+    axes[0, 0].set_ylabel("success rate")
+    axes[1, 0].set_ylabel("force-violation rate")
+    axes[0, 0].legend(loc="lower left", fontsize=8)
+    fig.suptitle("Robustness to VLA-like errors (bands: Wilson 95%)")
+    return _save(fig, path, dpi)
