@@ -166,6 +166,8 @@ def test_plot_robustness(tmp_path: Path) -> None:
                     }
                 )
     img = load_png(plot_robustness(summarize(records), severities, tmp_path / "robustness.png", dpi=DPI))
-    assert has_colour(img, STAGE_COLORS["adaptor"], min_pixels=20) or img.std() > 10
+    for stage in ("baseline", "adaptor"):  # both curves are drawn in their stage colour
+        rgb = np.array([int(STAGE_COLORS[stage][i : i + 2], 16) for i in (1, 3, 5)])
+        assert int(np.all(np.abs(img.astype(float) - rgb) <= 12, axis=-1).sum()) >= 20
     with pytest.raises(ValueError):
         plot_robustness(summarize(records), {}, tmp_path / "none.png")
