@@ -6,13 +6,13 @@ from compliantvla.coach.rules import RuleCoach
 RANGE = ImpedanceRange(300.0, 1500.0)
 
 
-def inp(t=0.0, force=(0, 0, 0), motion=(0.02, 0, 0), role="free"):
+def inp(t=0.0, force=(0, 0, 0), motion=(0.02, 0, 0), role="free", velocity=None, gripper_closed=True):
     return CoachInput(
         time_s=t,
         instruction="wipe the whiteboard",
         wrench_base_n=np.array([*force, 0, 0, 0.0]),
-        ee_velocity_m_per_s=np.zeros(3),
-        gripper_closed=True,
+        ee_velocity_m_per_s=np.array(velocity if velocity is not None else np.array(motion) / 0.05),
+        gripper_closed=gripper_closed,
         commanded_motion_m=np.array(motion),
         impedance_range=RANGE,
         extra={"motion_axis_role": role},
@@ -93,3 +93,18 @@ def test_primary_axis_has_hysteresis():
 def test_nan_force_does_not_crash_and_advice_validates():
     a = RuleCoach().advise(inp(force=(np.nan, 0, 0)))
     assert isinstance(a, Advice) and np.all(np.isfinite(a.stiffness_n_per_m))
+
+
+def test_payload_weight_is_not_contact_and_a_blocked_motion_is():
+    c = RuleCoach()
+    # a held 0.5 kg object: 4.9 N straight down on the wrist, moving freely at 40 cm/s
+    assert c.advise(inp(0.0, force=(0, 0, -4.9), motion=(0.02, 0, 0))).phase is Phase.FREE_MOTION
+    # the same force with an open gripper is contact
+    assert (
+        c.advise(inp(1.0, force=(0, 0, -4.9), motion=(0.02, 0, 0), gripper_closed=False)).phase
+        is Phase.CONTACT
+    )
+    c.reset()
+    # commanded 20 cm/s, not moving, only 2 N measured: blocked by something -> contact
+    a = c.advise(inp(0.0, force=(-2.0, 0, 0), motion=(0.01, 0, 0), velocity=(0.0, 0, 0)))
+    assert a.phase is Phase.CONTACT and "moving 0 cm/s" in a.reason

@@ -2,9 +2,12 @@
 
 Phase (from the wrench, EE velocity, gripper state and the commanded motion):
 
-- ``Contact``: |F| >= ``contact_n`` (3 N), judged on the larger of the instantaneous wrench and the
+- ``Contact``: the motion is blocked (commanded > 2 cm/s, measured EE speed < 20 % of it, |F| >
+  ``touch_n``), or |F| >= ``contact_n`` (3 N), judged on the larger of the instantaneous wrench and the
   peak since the last query; or a contact within ``contact_hold_s`` (1 s) while the commanded
   motion does not lead away from it (a wiping stroke skipping over the surface stays in Contact).
+- A closed gripper with a light, straight-down force (< ``payload_max_n``) is carrying a payload:
+  its weight is not contact.
 - ``Retreat``: no contact now, a contact within the last ``retreat_window_s`` and the commanded
   motion points away from it (along the last contact force, which pushes the hand out of the
   surface), or upward.
@@ -54,6 +57,7 @@ class RuleCoach:
     retreat_window_s: float = 2.0
     contact_hold_s: float = 1.0
     primary_switch_ratio: float = 1.5
+    payload_max_n: float = 10.0
     motion_axis_scale: float = 0.85
     constraint_axis_scale: float = 1.2
     damping_ratio: float = 0.15
@@ -87,6 +91,18 @@ class RuleCoach:
         fn = float(np.linalg.norm(f))
         motion = np.asarray(inp.commanded_motion_m, dtype=float)
         speed = float(np.linalg.norm(motion)) / self.env_step_s
+        if inp.gripper_closed and fn < self.payload_max_n and f[2] < -0.8 * fn:
+            # A held object's weight pulls the wrist straight down: that is a payload, not contact.
+            fn = 0.0
+        v = np.nan_to_num(np.asarray(inp.ee_velocity_m_per_s, dtype=float), nan=0.0)
+        blocked = speed > 0.02 and float(np.linalg.norm(v)) < 0.2 * speed and fn > self.touch_n
+        if blocked and fn < self.contact_n:
+            self._last_contact_time_s = inp.time_s
+            self._last_contact_dir = f / fn
+            return (
+                Phase.CONTACT,
+                f"commanded {speed * 100:.0f} cm/s but moving {np.linalg.norm(v) * 100:.0f} cm/s",
+            )
         if fn >= self.contact_n:
             self._last_contact_time_s = inp.time_s
             self._last_contact_dir = f / fn
