@@ -16,3 +16,5 @@ PY=${PYTHON:-$(command -v python3.11 || command -v python3)}
 .venv/bin/python -m pip install -q -e ".[mujoco,openpi,vlm,dev]"
 # openpi's own client, only for the interop tests (it pins numpy<2, so without its dependencies).
 .venv/bin/python -m pip install -q --no-deps "openpi-client==0.1.2"
+# the json-numpy package OpenVLA-OFT's server uses, only for the codec interop tests (needs only numpy).
+.venv/bin/python -m pip install -q --no-deps "json-numpy==2.1.0"

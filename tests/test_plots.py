@@ -12,8 +12,8 @@ from compliantvla.coach.base import PHASES
 from compliantvla.evaluation.metrics import summarize
 from compliantvla.evaluation.plots import (
     PHASE_COLORS,
-    phase_spans,
     STAGE_COLORS,
+    phase_spans,
     plot_outcomes,
     plot_robustness,
     plot_task_comparison,

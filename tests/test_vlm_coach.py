@@ -1,23 +1,19 @@
 """VLMCoach against a real local HTTP server speaking the OpenAI chat-completions API.
 
-The server (stdlib ``http.server`` in a thread, 127.0.0.1, port 0) records every request and answers
-from a per-test script: good replies, malformed ones, HTTP errors, a stall past the client timeout
-and a dropped connection. Nothing here touches the network beyond localhost.
+The server (``tests/fake_openai_server.py``: stdlib ``http.server`` in a thread, 127.0.0.1, port 0)
+records every request and answers from a per-test script: good replies, malformed ones, HTTP
+errors, a stall past the client timeout and a dropped connection. Nothing here touches the network
+beyond localhost.
 """
 
 from __future__ import annotations
 
 import base64
-import contextlib
 import io
 import json
 import re
-import socket
-import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
 import numpy as np
@@ -42,131 +38,32 @@ from compliantvla.coach.vlm import (  # noqa: E402
     extract_json_object,
     parse_impedance_reply,
 )
+from fake_openai_server import Drop, FakeServer, FakeServerState, Reply, Status, start_server  # noqa: E402
 
 RANGE = ImpedanceRange(300.0, 700.0)
 FAST_FAIL_S = 2.0  # every failure must surface well within this
 
 # ------------------------------------------------------------------------------------------------
-# The fake OpenAI-compatible server
-
-
-@dataclass
-class Reply:
-    """200 with a chat completion whose message content is ``content`` (None -> null)."""
-
-    content: str | None
-    stall_s: float = 0.0
-
-
-@dataclass
-class Status:
-    """An HTTP error with an OpenAI-style error body."""
-
-    code: int
-    message: str = "scripted error"
-
-
-@dataclass
-class Drop:
-    """Read the request, then close the connection without answering."""
-
-
-@dataclass
-class FakeServerState:
-    script: list[Reply | Status | Drop] = field(default_factory=list)
-    requests: list[dict[str, Any]] = field(default_factory=list)
-    reject_json_schema: bool = False
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-
-class _Handler(BaseHTTPRequestHandler):
-    server: _Server
-
-    def log_message(self, format: str, *args: Any) -> None:  # silence stderr
-        pass
-
-    def _send_json(self, code: int, payload: dict[str, Any]) -> None:
-        data = json.dumps(payload).encode()
-        self.send_response(code)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(data)))
-        self.end_headers()
-        self.wfile.write(data)
-
-    def do_POST(self) -> None:
-        state = self.server.state
-        body = json.loads(self.rfile.read(int(self.headers.get("Content-Length", "0"))) or b"{}")
-        with state.lock:
-            state.requests.append(
-                {"path": self.path, "headers": {k.lower(): v for k, v in self.headers.items()}, "body": body}
-            )
-            if state.reject_json_schema and "response_format" in body:
-                action: Reply | Status | Drop = Status(
-                    400, "response_format type 'json_schema' is not supported by this server"
-                )
-            elif state.script:
-                action = state.script.pop(0)
-            else:
-                action = Status(500, "no scripted reply left")
-        if isinstance(action, Drop):
-            self.close_connection = True
-            self.connection.shutdown(socket.SHUT_RDWR)
-            return
-        if isinstance(action, Status):
-            self._send_json(
-                action.code, {"error": {"message": action.message, "type": "scripted", "code": action.code}}
-            )
-            return
-        time.sleep(action.stall_s)
-        with contextlib.suppress(OSError):  # the client may have given up (stall test)
-            self._send_json(
-                200,
-                {
-                    "id": "chatcmpl-test",
-                    "object": "chat.completion",
-                    "created": 0,
-                    "model": body.get("model", "?"),
-                    "choices": [
-                        {
-                            "index": 0,
-                            "message": {"role": "assistant", "content": action.content},
-                            "finish_reason": "stop",
-                        }
-                    ],
-                    "usage": {"prompt_tokens": 100, "completion_tokens": 20, "total_tokens": 120},
-                },
-            )
-
-
-class _Server(ThreadingHTTPServer):
-    daemon_threads = True
-    state: FakeServerState
-
-    def handle_error(self, request: Any, client_address: Any) -> None:  # no tracebacks on stderr
-        pass
+# The fake OpenAI-compatible server (tests/fake_openai_server.py)
 
 
 @pytest.fixture(scope="module")
-def server_url() -> Iterator[tuple[str, _Server]]:
-    server = _Server(("127.0.0.1", 0), _Handler)
-    server.state = FakeServerState()
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
-    thread.start()
-    host, port = server.server_address[:2]
-    yield f"http://{host}:{port}/v1", server
+def server_url() -> Iterator[tuple[str, FakeServer]]:
+    server = start_server()
+    yield server.url, server
     server.shutdown()
     server.server_close()
 
 
 @pytest.fixture
-def fake(server_url: tuple[str, _Server]) -> FakeServerState:
+def fake(server_url: tuple[str, FakeServer]) -> FakeServerState:
     state = FakeServerState()
     server_url[1].state = state
     return state
 
 
 @pytest.fixture
-def make_coach(server_url: tuple[str, _Server], monkeypatch: pytest.MonkeyPatch):
+def make_coach(server_url: tuple[str, FakeServer], monkeypatch: pytest.MonkeyPatch):
     monkeypatch.delenv("COMPLIANTVLA_TEST_KEY", raising=False)
 
     def _make(**overrides: Any) -> VLMCoach:

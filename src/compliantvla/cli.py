@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from compliantvla import __version__
+from compliantvla.coach.factory import COACH_KINDS
 
 
 def _tasks(text: str) -> tuple[str, ...]:
@@ -23,21 +24,59 @@ def _tasks(text: str) -> tuple[str, ...]:
 def _protocol(args: argparse.Namespace):
     from compliantvla.adaptor import AdaptorConfig
     from compliantvla.evaluation.protocol import ProtocolConfig
+    from compliantvla.policies.chunking import ChunkingConfig
 
+    # validates --replan-steps/--lookahead-steps/--blend-steps here, not in every worker
+    ChunkingConfig(
+        replan_steps=args.replan_steps, lookahead_steps=args.lookahead_steps, blend_steps=args.blend_steps
+    )
     return ProtocolConfig(
         force_limit_n=args.force_limit,
         violation_rate=args.violation_rate,
         replan_steps=args.replan_steps,
+        lookahead_steps=args.lookahead_steps,
+        blend_steps=args.blend_steps,
         max_env_steps=args.max_steps,
         frame_every_steps=getattr(args, "frames_every", 0),
-        adaptor=AdaptorConfig(force_limit_n=args.force_limit, coach_period_s=args.coach_period),
+        adaptor=AdaptorConfig(
+            force_limit_n=args.force_limit,
+            coach_period_s=args.coach_period,
+            coach_timeout_s=args.coach_timeout,
+            coach_grace_s=args.coach_grace,
+        ),
     )
 
 
 def _add_protocol_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--severity", type=float, default=1.0, help="stand-in imperfection severity (0 = clean)")
-    p.add_argument("--coach", default="offline", choices=["offline"], help="coach for the adaptor stage")
+    p.add_argument(
+        "--coach",
+        default="offline",
+        choices=list(COACH_KINDS),
+        help="coach for the adaptor stage: offline (the default offline coach), rules (v1), scenario (v2), "
+        "openai (any OpenAI-compatible VLM server), replay (advice recorded in an earlier episode)",
+    )
     p.add_argument("--coach-period", type=float, default=0.5, help="seconds between coach queries")
+    p.add_argument(
+        "--coach-timeout", type=float, default=5.0, help="seconds before a coach request is dropped"
+    )
+    p.add_argument(
+        "--coach-grace",
+        type=float,
+        default=2.0,
+        help="episode seconds without valid advice before the offline fallback coach answers",
+    )
+    p.add_argument("--coach-base-url", default=None, help="openai: server URL, e.g. http://localhost:8000/v1")
+    p.add_argument("--coach-model", default=None, help="openai: model name (default gpt-4o-mini)")
+    p.add_argument(
+        "--coach-api-key-env",
+        default="OPENAI_API_KEY",
+        help="openai: environment variable holding the API key (the key is never written anywhere)",
+    )
+    p.add_argument(
+        "--coach-mode", default="two_step", choices=["two_step", "combined"], help="openai: 2 prompts or 1"
+    )
+    p.add_argument("--coach-replay", default=None, help="replay: episode.json or results.json to play back")
     p.add_argument("--force-limit", type=float, default=30.0, help="force limit per axis [N]")
     p.add_argument(
         "--violation-rate",
@@ -46,16 +85,58 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
         help="sample rate of the 3-consecutive rule (the other verdict is recorded too)",
     )
     p.add_argument("--replan-steps", type=int, default=5, help="env steps each chunk runs open-loop")
+    p.add_argument(
+        "--lookahead-steps",
+        type=int,
+        default=None,
+        help="network policies: request the next chunk this many env steps before the current one runs "
+        "out (default: --replan-steps; 0: wait for each chunk synchronously)",
+    )
+    p.add_argument("--blend-steps", type=int, default=0, help="rows over which old and new chunk cross-fade")
+    p.add_argument(
+        "--policy",
+        default="scripted",
+        choices=["scripted", "openpi", "openvla-oft", "rdt", "replay"],
+        help="scripted stand-in, an openpi server (Pi0/Pi0.5), an OpenVLA-OFT deploy.py server, "
+        "RDT-1B behind `compliantvla serve`, or a recorded replay",
+    )
+    p.add_argument("--policy-host", default="127.0.0.1", help="policy server host")
+    p.add_argument(
+        "--policy-port", type=int, default=None, help="policy server port (openpi/rdt 8000, openvla-oft 8777)"
+    )
+    p.add_argument(
+        "--policy-api-key-env",
+        default=None,
+        help="environment variable holding the policy server's API key (never written anywhere)",
+    )
+    p.add_argument("--policy-replay", default=None, help="replay: a .json/.npz chunk recording")
     p.add_argument("--max-steps", type=int, default=None, help="override the task's time limit [env steps]")
+
+
+def _coach_spec(args: argparse.Namespace):
+    """The ``--coach*`` flags as a CoachSpec (plain values; the coach itself is built per episode)."""
+    from compliantvla.coach.factory import CoachSpec
+
+    return CoachSpec(
+        kind=args.coach,
+        base_url=args.coach_base_url,
+        model=args.coach_model,
+        api_key_env=args.coach_api_key_env,
+        mode=args.coach_mode,
+        timeout_s=args.coach_timeout,
+        replay_path=args.coach_replay,
+    )
 
 
 def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
     meta = {
         "compliantvla_version": __version__,
         "command": " ".join(sys.argv),
-        "policy": "scripted stand-in (privileged sim state, VLA action format)",
+        "policy": _policy_description(args),
+        "policy_config": _policy_spec(args).describe(),
         "severity": args.severity,
         "coach": args.coach,
+        "coach_config": _coach_spec(args).describe(),
         "force_limit_n": args.force_limit,
         "violation_rule": "3 consecutive samples",
         "violation_rate": args.violation_rate,
@@ -65,6 +146,28 @@ def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
     }
     meta.update(extra or {})
     return meta
+
+
+def _policy_spec(args: argparse.Namespace):
+    """The ``--policy*`` flags as a PolicySpec (plain values; the policy is built per episode)."""
+    from compliantvla.policies.factory import PolicySpec
+
+    return PolicySpec(
+        kind=args.policy,
+        host=args.policy_host,
+        port=args.policy_port,
+        api_key_env=args.policy_api_key_env,
+        replay_path=args.policy_replay,
+    )
+
+
+def _policy_description(args: argparse.Namespace) -> str:
+    if args.policy == "scripted":
+        return "scripted stand-in (privileged sim state, VLA action format)"
+    if args.policy == "replay":
+        return f"replay of recorded chunks ({args.policy_replay})"
+    spec = _policy_spec(args)
+    return f"{args.policy} policy server at {spec.host}:{spec.resolved_port} (metadata per episode)"
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -87,10 +190,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         stages=stages,
         severity=args.severity,
-        coach=args.coach,
+        coach=_coach_spec(args),
         workers=args.workers,
         protocol=_protocol(args),
+        policy=_policy_spec(args),
     )
+    if "adaptor" in stages and args.coach in ("openai", "replay"):
+        from compliantvla.evaluation.runner import make_coach
+
+        make_coach(cfg.coach, tasks[0], cfg.seeds[0])  # fail now on a missing key or recording
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     total = len(tasks) * len(stages) * args.episodes
@@ -139,7 +247,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from compliantvla.evaluation import plots, report
     from compliantvla.evaluation.protocol import run_episode
     from compliantvla.evaluation.runner import make_coach, make_env, validate_tasks
-    from compliantvla.policies.scripted.registry import stand_in
+    from compliantvla.policies.factory import make_policy
 
     try:
         validate_tasks((args.task,))
@@ -148,10 +256,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    env = make_env(args.task, render=args.frames_every > 0)
+    spec = _coach_spec(args)
+    coach = make_coach(spec, args.task, args.seed) if args.stage == "adaptor" else None
+    render = args.frames_every > 0 or (coach is not None and coach.needs_images)
+    env = make_env(args.task, render=render or _policy_spec(args).needs_images)
     try:
-        policy = stand_in(args.task, args.severity)
-        coach = make_coach(args.coach) if args.stage == "adaptor" else None
+        policy = make_policy(_policy_spec(args), args.task, args.severity, env)
         record, trace, frames = run_episode(env, policy, args.stage, args.seed, coach, _protocol(args))
     finally:
         env.close()
@@ -226,17 +336,19 @@ def cmd_coach(args: argparse.Namespace) -> int:
         impedance_range=ImpedanceRange(args.k_min, args.k_max),
         images=images,
     )
-    if args.backend == "offline":
-        from compliantvla.coach.rules import RuleCoach
+    from compliantvla.coach.factory import CoachSpec, build_coach
 
-        coach = RuleCoach()
-    else:
-        from compliantvla.coach.vlm import VLMCoach, VLMCoachConfig
-
-        kw = {"model": args.model}
-        if args.base_url:
-            kw["base_url"] = args.base_url
-        coach = VLMCoach(VLMCoachConfig(**kw))
+    coach = build_coach(
+        CoachSpec(
+            kind=args.backend,
+            base_url=args.base_url,
+            model=args.model,
+            api_key_env=args.api_key_env,
+            mode=args.mode,
+        )
+    )
+    if hasattr(coach, "reset"):
+        coach.reset()
     t0 = time.perf_counter()
     advice = coach.advise(inp)
     latency = time.perf_counter() - t0
@@ -325,9 +437,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("coach", help="ask a coach once about one observation")
-    p.add_argument("--backend", default="offline", choices=["offline", "openai"])
-    p.add_argument("--base-url", default=None)
+    p.add_argument("--backend", default="offline", choices=["offline", "rules", "scenario", "openai"])
+    p.add_argument("--base-url", default=None, help="openai: server URL (default api.openai.com)")
     p.add_argument("--model", default="gpt-4o-mini")
+    p.add_argument("--api-key-env", default="OPENAI_API_KEY", help="openai: variable holding the key")
+    p.add_argument("--mode", default="two_step", choices=["two_step", "combined"], help="openai: prompts")
     p.add_argument("--instruction", required=True)
     p.add_argument("--wrist", default=None)
     p.add_argument("--overview", default=None)

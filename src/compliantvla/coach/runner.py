@@ -11,6 +11,13 @@
   the fallback coach (the offline rules, instant) answers instead and the fallback is counted.
 
 ``poll`` and ``maybe_request`` are called at env-step rate by the adaptor, never inside the tick.
+
+Accounting (``CoachStats``, per episode, in the results as ``coach_stats``): requests, replies,
+failures by kind (``failure_kind``: e.g. ``http_429``, ``timeout``, ``invalid_reply``), runner
+timeouts, late replies dropped, polls served by the fallback, replies whose gains the coach had to
+clamp into the range, latencies and tokens. Every accepted reply is also appended to
+``CoachRunner.advice_log`` (``AdviceLogEntry``, one per delivered advice; the episode record's
+``advice_log``, which ``coach.replay`` plays back).
 """
 
 from __future__ import annotations
@@ -19,7 +26,8 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from typing import Any
 
 from compliantvla.coach.base import Advice, Coach, CoachInput
 
@@ -37,6 +45,7 @@ class CoachStats:
     latencies_s: list[float] = field(default_factory=list)
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    clamped_replies: int = 0
 
     def as_dict(self) -> dict:
         lat = sorted(self.latencies_s)
@@ -52,7 +61,59 @@ class CoachStats:
             "latency_max_s": lat[-1] if lat else None,
             "prompt_tokens": self.prompt_tokens,
             "completion_tokens": self.completion_tokens,
+            "clamped_replies": self.clamped_replies,
         }
+
+
+@dataclass(frozen=True)
+class AdviceLogEntry:
+    """One advice the runner delivered. Times are episode (sim) time [s]; latency is wall time [s]."""
+
+    time_s: float  # when the answered input was taken (the request time)
+    received_s: float  # when the advice became visible to the adaptor
+    phase: str
+    stiffness_n_per_m: list[float]
+    damping_ns_per_m: list[float]
+    reason: str
+    source: str
+    latency_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+MAX_LOG_ENTRIES = 10_000  # bounds memory on very long runs; ~2 per second of episode time
+
+
+def failure_kind(err: BaseException | None) -> str:
+    """A short, stable name for why a request failed (the key in ``CoachStats.failures``).
+
+    The ``openai`` exception that caused a ``CoachReplyError`` names transport failures
+    (``http_<status>``, ``timeout``, ``connection``); reply failures are ``empty_reply``,
+    ``invalid_json`` or ``invalid_reply``; anything else is the exception's class name.
+    """
+    if err is None:
+        return "no_advice"
+    cause = err.__cause__
+    if cause is not None:
+        status = getattr(cause, "status_code", None)
+        if isinstance(status, int):
+            return f"http_{status}"
+        cause_name = type(cause).__name__
+        if "Timeout" in cause_name:
+            return "timeout"
+        if "Connection" in cause_name:
+            return "connection"
+    if type(err).__name__ == "CoachReplyError":
+        text = str(err)
+        if "empty" in text:
+            return "empty_reply"
+        if "no JSON object" in text:
+            return "invalid_json"
+        if "time budget" in text:
+            return "timeout"
+        return "invalid_reply"
+    return type(err).__name__
 
 
 class _Request:
@@ -63,6 +124,7 @@ class _Request:
         self.advice: Advice | None = None
         self.error: BaseException | None = None
         self.usage: dict | None = None
+        self.clamped = False
 
 
 class CoachRunner:
@@ -89,6 +151,7 @@ class CoachRunner:
 
     def reset(self) -> None:
         self.stats = CoachStats()
+        self.advice_log: list[AdviceLogEntry] = []
         self.latest: Advice | None = None
         self.latest_received_s: float | None = None
         self._pending: _Request | None = None
@@ -116,9 +179,15 @@ class CoachRunner:
 
     def _work(self, req: _Request) -> None:
         try:
-            req.advice = self.coach.advise(req.inp)
-            usage = getattr(self.coach, "last_usage", None)
-            req.usage = dict(usage) if isinstance(usage, dict) else None
+            with_info = getattr(self.coach, "advise_with_info", None)
+            if with_info is not None:  # VLMCoach: this call's own info (safe if an old thread lingers)
+                req.advice, info = with_info(req.inp)
+                req.usage = dict(info.usage)
+                req.clamped = bool(getattr(info, "clamped", False))
+            else:
+                req.advice = self.coach.advise(req.inp)
+                usage = getattr(self.coach, "last_usage", None)
+                req.usage = dict(usage) if isinstance(usage, dict) else None
         except BaseException as err:  # any coach failure is data, never a crash of the run
             req.error = err
         finally:
@@ -137,7 +206,7 @@ class CoachRunner:
             self._pending = None
             latency = self._wall() - req.sent_wall_s
             if req.error is not None or req.advice is None:
-                self.stats.failures[type(req.error).__name__] += 1
+                self.stats.failures[failure_kind(req.error)] += 1
                 return
             advice = req.advice
             advice.latency_s = latency
@@ -147,8 +216,22 @@ class CoachRunner:
             if req.usage:
                 self.stats.prompt_tokens += int(req.usage.get("prompt_tokens", 0) or 0)
                 self.stats.completion_tokens += int(req.usage.get("completion_tokens", 0) or 0)
+            self.stats.clamped_replies += int(req.clamped)
             self.latest = advice
             self.latest_received_s = time_s
+            if len(self.advice_log) < MAX_LOG_ENTRIES:
+                self.advice_log.append(
+                    AdviceLogEntry(
+                        time_s=float(advice.time_s),
+                        received_s=float(time_s),
+                        phase=advice.phase.value,
+                        stiffness_n_per_m=[float(v) for v in advice.stiffness_n_per_m],
+                        damping_ns_per_m=[float(v) for v in advice.damping_ns_per_m],
+                        reason=advice.reason,
+                        source=advice.source,
+                        latency_s=float(latency),
+                    )
+                )
         elif self._wall() - req.sent_wall_s > self.timeout_s:
             self.stats.timeouts += 1
             self._pending = None  # abandoned: its thread may finish later; the answer is dropped

@@ -425,6 +425,7 @@ class VLMCallInfo:
     latency_s: float
     json_schema: bool  # whether the last request carried response_format json_schema
     error: str | None = None
+    clamped: bool = False  # the reply's K lay outside the impedance range and was clamped into it
 
 
 @dataclass
@@ -435,6 +436,7 @@ class _CallRecord:
     )
     raw_replies: list[str] = field(default_factory=list)
     json_schema: bool = False
+    clamped: bool = False
 
     def add_usage(self, usage: Any) -> None:
         for key in ("prompt_tokens", "completion_tokens", "total_tokens"):
@@ -531,6 +533,7 @@ class VLMCoach:
                 )
                 reason = " | ".join(r for r in (phase_reply.reason, impedance.reason) if r)
             stiffness_n_per_m, damping_ns_per_m = final_gains(impedance, inp.impedance_range)
+            record.clamped = not np.array_equal(stiffness_n_per_m, np.asarray(impedance.stiffness_n_per_m))
         except CoachReplyError as err:
             error = str(err)
             err.call_info = self._finish(record, start_s, error)
@@ -575,6 +578,7 @@ class VLMCoach:
             latency_s=time.monotonic() - start_s,
             json_schema=record.json_schema,
             error=error,
+            clamped=record.clamped,
         )
         self.last_call = info
         return info

@@ -50,6 +50,9 @@ class TaskSpec:
 class Observation:
     """What a policy and a coach see at one env step.
 
+    Images are upright RGB (row 0 is the top of the picture), HxWx3 uint8, keyed ``"wrist"`` and
+    ``"overview"``; adapters for policies trained on flipped renders (LIBERO) flip them themselves.
+
     ``state`` is the proprioceptive vector the LIBERO/openpi convention uses: TCP position (3),
     TCP orientation as axis-angle (3), gripper finger positions (2). ``privileged`` carries
     simulator state for stand-in policies only; real policies must not read it.
@@ -65,6 +68,7 @@ class Observation:
     state: np.ndarray
     images: dict[str, np.ndarray] = field(default_factory=dict)
     privileged: dict[str, Any] = field(default_factory=dict)
+    joint_pos_rad: np.ndarray | None = None  # arm joint positions (RDT-style policies need them)
 
 
 @runtime_checkable

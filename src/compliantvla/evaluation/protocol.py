@@ -24,6 +24,7 @@ from compliantvla.coach.base import Coach, CoachInput
 from compliantvla.controller import mat_to_quat, quat_log
 from compliantvla.envs.base import Env
 from compliantvla.policies.base import Policy, PolicyError
+from compliantvla.policies.chunking import ChunkExecutor, ChunkingConfig
 from compliantvla.safety import ForceMonitor
 
 STAGES = ("baseline", "adaptor")
@@ -38,6 +39,10 @@ class ProtocolConfig:
     consecutive_violations: int = 3
     violation_rate: str = "env"  # "env" (default, the env step rate) or "physics" (every tick)
     replan_steps: int = 5
+    # chunk execution (policies/chunking.py): None = replan_steps; 0 = synchronous. In-process
+    # policies (is_local) always run synchronously.
+    lookahead_steps: int | None = None
+    blend_steps: int = 0  # rows over which an old chunk cross-fades into the next one
     max_env_steps: int | None = None  # None: the task's limit
     frame_every_steps: int = 0  # >0: keep camera frames every k env steps (episode recordings)
     adaptor: AdaptorConfig = field(default_factory=AdaptorConfig)
@@ -83,13 +88,21 @@ def run_episode(
     frames: dict[str, list] = {"time_s": [], "wrist": [], "overview": []}
     wall0 = time.perf_counter()
 
-    obs = env.reset(seed)
-    policy.reset(seed)
+    env.reset(seed)
+    executor = ChunkExecutor(
+        policy,
+        ChunkingConfig(
+            replan_steps=cfg.replan_steps, lookahead_steps=cfg.lookahead_steps, blend_steps=cfg.blend_steps
+        ),
+    )
     adaptor: Adaptor | None = None
     needs_images = bool(getattr(policy, "needs_images", False))
 
     def coach_input() -> CoachInput:
         s = env.robot_state()
+        # images only for a coach request that is due now: the fallback coach (polled every env step
+        # while the coach is silent) never needs them, so they are rendered at the coach's rate
+        render = adaptor is not None and adaptor.coach.needs_images and adaptor.runner.due(s.time_s)
         return CoachInput(
             time_s=s.time_s,
             instruction=task.instruction,
@@ -98,7 +111,7 @@ def run_episode(
             gripper_closed=bool(adaptor.gripper > 0) if adaptor else False,
             commanded_motion_m=adaptor.commanded_motion_m.copy() if adaptor else np.zeros(3),
             impedance_range=task.impedance_range,
-            images=env.render() if (adaptor and adaptor.coach.needs_images) else {},
+            images=env.render() if render else {},
             extra={"motion_axis_role": task.motion_axis_role, "task_id": task.task_id},
         )
 
@@ -108,20 +121,15 @@ def run_episode(
 
     base_k = getattr(env, "baseline_gains", None)
     outcome, reason = "timeout", f"no success within {max_steps} env steps"
-    chunk: np.ndarray | None = None
-    chunk_idx = 0
-    policy_latencies: list[float] = []
     steps = 0
+
+    def observe() -> Any:
+        return env.observe(images=needs_images)
+
     try:
+        executor.start(seed)  # policy.reset(seed); a server that is not up ends the episode as error
         for step in range(max_steps):
-            if chunk is None or chunk_idx >= min(cfg.replan_steps, chunk.shape[0]):
-                obs = env.observe(images=needs_images)
-                t0 = time.perf_counter()
-                chunk = policy.infer(obs).actions
-                policy_latencies.append(time.perf_counter() - t0)
-                chunk_idx = 0
-            action = chunk[chunk_idx]
-            chunk_idx += 1
+            action = executor.next_action(observe)
             if stage == "baseline":
                 wrenches = env.step_baseline(action)
                 phys_mon.update_many(wrenches)
@@ -178,6 +186,9 @@ def run_episode(
         outcome, reason = "error", f"policy: {err}"
     except Exception as err:  # a run never crashes the evaluation; the reason is recorded
         outcome, reason = "error", f"{type(err).__name__}: {err}"
+    finally:
+        chunk_stats = executor.summary(steps)  # before close(): that may wait for a late reply
+        executor.close()
 
     for key, val in trace.items():
         trace[key] = val[:steps]
@@ -201,12 +212,15 @@ def run_episode(
         "wall_s": time.perf_counter() - wall0,
         "policy": getattr(policy, "name", type(policy).__name__),
         "coach": adaptor.coach.name if adaptor else "none",
-        "policy_latency_mean_s": float(np.mean(policy_latencies)) if policy_latencies else None,
+        "policy_metadata": getattr(policy, "metadata", None),
+        **chunk_stats,
     }
     if hasattr(env, "task_metrics"):
         record["task_metrics"] = env.task_metrics()
     if adaptor is not None:
         record["coach_stats"] = adaptor.runner.stats.as_dict()
+        # one entry per advice the coach runner delivered (coach.runner.AdviceLogEntry); replayable
+        record["advice_log"] = [e.as_dict() for e in adaptor.runner.advice_log]
         record["gain_clamp_events"] = adaptor.clamp_events
         record["controller_nonfinite_events"] = adaptor.controller.nonfinite_events
         record["stiffness_by_phase"] = stiffness_by_phase(trace)

@@ -15,8 +15,9 @@ become null.
 ``results.csv``: one row per episode. Scalars as they are; list fields flattened with the axis
 before the unit (``peak_force_n`` -> ``peak_force_x_n``, ``peak_force_y_n``, ``peak_force_z_n``);
 ``stiffness_by_phase`` as ``stiffness_<phase>_mean_{x,y,z}_n_per_m`` and
-``stiffness_<phase>_samples`` (min/max per phase are in ``results.json``). None and non-finite
-values are empty cells.
+``stiffness_<phase>_samples`` (min/max per phase are in ``results.json``); ``advice_log`` (the
+coach's delivered advice, one entry each) only in ``results.json``. None and non-finite values are
+empty cells.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from compliantvla.evaluation.metrics import paired_differences, summarize
 
 RESULTS_JSON = "results.json"
 RESULTS_CSV = "results.csv"
+JSON_ONLY_FIELDS: frozenset[str] = frozenset({"advice_log"})  # per-episode lists: results.json only
 
 # Unit suffixes in our names, longest first, so "stiffness_n_per_m" splits as "stiffness" + "_n_per_m".
 _UNIT_SUFFIXES = ("_ns_per_m", "_n_per_m", "_nm_per_rad", "_m_per_s", "_rad", "_nm", "_ns", "_n", "_m", "_s")
@@ -202,6 +204,8 @@ def flatten_record(record: Mapping[str, Any]) -> dict[str, Any]:
     rec = to_jsonable(record)
     out: dict[str, Any] = {}
     for key, value in rec.items():
+        if key in JSON_ONLY_FIELDS:
+            continue
         if key == "stiffness_by_phase" and isinstance(value, Mapping):
             for phase, stats in value.items():
                 stem = f"stiffness_{str(phase).lower()}"

@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from compliantvla.coach.factory import CoachSpec, build_coach
 from compliantvla.evaluation.protocol import STAGES, ProtocolConfig, run_episode
+from compliantvla.policies.factory import PolicySpec, make_policy
 
 
 @dataclass(frozen=True)
@@ -27,9 +29,10 @@ class EvalConfig:
     seed: int = 0
     stages: tuple[str, ...] = STAGES
     severity: float = 1.0
-    coach: str = "offline"
+    coach: str | CoachSpec = "offline"  # a kind name or a CoachSpec (plain values: pickles to workers)
     workers: int = 1
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    policy: PolicySpec = field(default_factory=PolicySpec)  # --policy ...: built in the worker
 
     @property
     def seeds(self) -> list[int]:
@@ -47,13 +50,17 @@ def make_env(task_id: str, render: bool = False):
     return cls(render=render)
 
 
-def make_coach(name: str):
-    """The coach for ``--coach`` (``offline`` here; the VLM coach is built by the CLI from its flags)."""
-    if name == "offline":
-        from compliantvla.coach.rules import RuleCoach
+def make_coach(spec: str | CoachSpec, task: str | None = None, seed: int | None = None):
+    """The coach for one episode, built where it runs (in the worker) from plain config.
 
-        return RuleCoach()
-    raise ValueError(f"unknown coach {name!r}; expected 'offline'")
+    ``spec`` is a kind (``offline``, ``rules``, ``scenario``, ``openai``, ``replay``) or a
+    ``CoachSpec`` with the ``--coach-*`` flags; ``task``/``seed`` pick a replay's recorded episode.
+    """
+    return build_coach(spec, task, seed)
+
+
+def _coach_needs_images(spec: str | CoachSpec) -> bool:
+    return (CoachSpec(kind=spec) if isinstance(spec, str) else spec).needs_images
 
 
 def validate_tasks(tasks: tuple[str, ...]) -> None:
@@ -66,15 +73,18 @@ def validate_tasks(tasks: tuple[str, ...]) -> None:
 
 def _run_block(task: str, stage: str, seeds: list[int], cfg: EvalConfig, trace_dir: str | None) -> list[dict]:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    from compliantvla.policies.scripted.registry import stand_in
 
-    env = make_env(task, render=cfg.protocol.frame_every_steps > 0)
+    coach_images = stage == "adaptor" and _coach_needs_images(cfg.coach)
+    needs_render = cfg.protocol.frame_every_steps > 0 or coach_images or cfg.policy.needs_images
+    env = make_env(task, render=needs_render)
     out = []
     try:
         for seed in seeds:
-            policy = stand_in(task, cfg.severity)
-            coach = make_coach(cfg.coach) if stage == "adaptor" else None
+            policy = make_policy(cfg.policy, task, cfg.severity, env)
+            coach = make_coach(cfg.coach, task, seed) if stage == "adaptor" else None
             record, trace, _ = run_episode(env, policy, stage, seed, coach, cfg.protocol)
+            if hasattr(policy, "close"):
+                policy.close()  # network clients: one connection per episode
             record["severity"] = cfg.severity
             if trace_dir:
                 np.savez_compressed(

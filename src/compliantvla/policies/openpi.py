@@ -30,7 +30,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -196,7 +196,13 @@ class OpenPIClient:
             a freshly started openpi server includes JIT compilation and can take tens of seconds.
         max_frame_bytes: largest frame accepted from or sent to the server (``None``: unlimited,
             like openpi's own client).
+        connect: connect in the constructor; ``False`` defers it to the first ``reset``/``infer``
+            (so an evaluation worker can build the client from plain config and report a server
+            that is not up as an episode error).
     """
+
+    # a network policy: the chunk executor prefetches its chunks in a background thread
+    is_local: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -212,12 +218,15 @@ class OpenPIClient:
         open_timeout_s: float = 10.0,
         recv_timeout_s: float | None = 120.0,
         max_frame_bytes: int | None = DEFAULT_MAX_FRAME_BYTES,
+        connect: bool = True,
     ) -> None:
         if connect_tries < 1:
             raise ValueError(f"connect_tries must be >= 1, got {connect_tries}")
         self.name = name
         self.uri = _format_uri(host, port)
         self.obs_adapter = obs_adapter
+        # the episode loop renders the cameras for us when an adapter builds image observations
+        self.needs_images = obs_adapter is not None
         self.connect_tries = int(connect_tries)
         self.connect_backoff_s = float(connect_backoff_s)
         self.connect_backoff_max_s = float(connect_backoff_max_s)
@@ -229,7 +238,8 @@ class OpenPIClient:
         self._ws: Any = None
         self.metadata: dict[str, Any] = {}
         self.seed: int | None = None
-        self._connect()
+        if connect:
+            self._connect()
 
     # -- connection ---------------------------------------------------------------------------
 
@@ -338,7 +348,19 @@ class OpenPIClient:
             request = self.obs_adapter(obs)
         else:
             raise TypeError(f"obs must be an Observation or a dict, got {type(obs).__name__}")
+        response, latency_s = self.exchange(request)
+        if "actions" not in response:
+            raise PolicyError(f"reply from {self.uri} has no 'actions' (got {sorted(response)})")
+        actions = validate_actions(response["actions"])
+        info = {key: value for key, value in response.items() if key != "actions"}
+        return ActionChunk(actions=actions, latency_s=latency_s, info=info)
 
+    def exchange(self, request: Mapping[str, Any]) -> tuple[dict[str, Any], float]:
+        """Send one request dict, return (the server's reply dict, round-trip latency [s]).
+
+        The reply is not checked beyond being a map; adapters whose servers answer something
+        other than (H, 7) actions (``policies.rdt``) build on this.
+        """
         from websockets.exceptions import ConnectionClosed
 
         with self._lock:
@@ -346,7 +368,7 @@ class OpenPIClient:
                 self._connect()
             start_s = time.perf_counter()
             try:
-                frame = msgpack_numpy.packb(request)
+                frame = msgpack_numpy.packb(dict(request))
             except (TypeError, ValueError) as exc:
                 raise PolicyError(f"cannot encode observation for {self.uri}: {exc}") from exc
             if self.max_frame_bytes is not None and len(frame) > self.max_frame_bytes:
@@ -384,9 +406,6 @@ class OpenPIClient:
                 raise PolicyError(f"unreadable reply from policy server {self.uri}: {exc}") from exc
             latency_s = time.perf_counter() - start_s
 
-        if not isinstance(response, dict) or "actions" not in response:
-            keys = sorted(response) if isinstance(response, dict) else type(response).__name__
-            raise PolicyError(f"reply from {self.uri} has no 'actions' (got {keys})")
-        actions = validate_actions(response["actions"])
-        info = {key: value for key, value in response.items() if key != "actions"}
-        return ActionChunk(actions=actions, latency_s=latency_s, info=info)
+        if not isinstance(response, dict):
+            raise PolicyError(f"reply from {self.uri} has no 'actions' (got {type(response).__name__})")
+        return response, latency_s

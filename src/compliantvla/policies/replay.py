@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -104,6 +104,9 @@ def save_replay(path: str | Path, chunks: Sequence[Any], meta: dict[str, Any] | 
 
 class ReplayPolicy:
     """A Policy that answers recorded chunks in order, then raises PolicyError("replay exhausted")."""
+
+    # in-process: executed synchronously by the chunk executor
+    is_local: ClassVar[bool] = True
 
     def __init__(self, chunks: Sequence[Any], *, name: str = "replay", meta: dict[str, Any] | None = None):
         self.chunks = _validated(chunks, name)

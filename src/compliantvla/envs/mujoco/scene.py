@@ -294,6 +294,7 @@ class FrankaScene:
             state=np.concatenate([s.tcp_pos_base_m, rotvec, fingers]),
             images=self.render() if images else {},
             privileged=self.privileged(),
+            joint_pos_rad=s.q_rad.copy(),
         )
 
     # --- rendering -----------------------------------------------------------------------------
