@@ -153,3 +153,30 @@ def test_cli_coach_offline_json(capsys):
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["phase"] == "Contact" and len(out["stiffness_n_per_m"]) == 3 and out["latency_s"] >= 0
+
+
+def test_cli_eval_severity_sweep_writes_a_robustness_curve(tmp_path):
+    rc = main(
+        [
+            "eval",
+            "--tasks",
+            "R2",
+            "--episodes",
+            "1",
+            "--severity",
+            "0,1",
+            "--max-steps",
+            "30",
+            "--workers",
+            "1",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert rc == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert sorted({e["severity"] for e in res["episodes"]}) == [0.0, 1.0]
+    assert {r["policy"] for r in res["summary"]} == {"scripted-R2(severity=0)", "scripted-R2(severity=1)"}
+    assert (tmp_path / "plots" / "robustness.png").stat().st_size > 10_000
+    assert (tmp_path / "severity_1" / "traces" / "R2_adaptor_0.npz").exists()
+    assert main(["run", "--task", "R2", "--severity", "0,1", "--out", str(tmp_path / "run")]) == 2

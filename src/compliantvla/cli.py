@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -47,8 +48,20 @@ def _protocol(args: argparse.Namespace):
     )
 
 
+def _severities(text: str) -> tuple[float, ...]:
+    vals = tuple(float(v) for v in text.split(",") if v.strip())
+    if not vals or any(v < 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"severity must be one or more numbers >= 0, got {text!r}")
+    return vals
+
+
 def _add_protocol_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--severity", type=float, default=1.0, help="stand-in imperfection severity (0 = clean)")
+    p.add_argument(
+        "--severity",
+        type=_severities,
+        default=(1.0,),
+        help="stand-in imperfection severity (0 = clean); eval takes a comma list for a robustness curve",
+    )
     p.add_argument(
         "--coach",
         default="offline",
@@ -134,7 +147,7 @@ def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
         "command": " ".join(sys.argv),
         "policy": _policy_description(args),
         "policy_config": _policy_spec(args).describe(),
-        "severity": args.severity,
+        "severity": list(args.severity) if len(args.severity) > 1 else args.severity[0],
         "coach": args.coach,
         "coach_config": _coach_spec(args).describe(),
         "force_limit_n": args.force_limit,
@@ -189,7 +202,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         seed=args.seed,
         stages=stages,
-        severity=args.severity,
+        severity=args.severity[0],
         coach=_coach_spec(args),
         workers=args.workers,
         protocol=_protocol(args),
@@ -201,8 +214,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         make_coach(cfg.coach, tasks[0], cfg.seeds[0])  # fail now on a missing key or recording
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    total = len(tasks) * len(stages) * args.episodes
+    severities = args.severity
+    total = len(severities) * len(tasks) * len(stages) * args.episodes
     t0 = time.perf_counter()
+    records: list[dict] = []
     with Progress(
         TextColumn("[bold]eval"),
         BarColumn(),
@@ -219,7 +234,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 description=f"{rec['task']} {rec['stage']} seed {rec['seed']}: {rec['outcome']}",
             )
 
-        records = run_eval(cfg, out, on_episode)
+        for sev in severities:
+            # One severity: traces in out/traces; a sweep: out/severity_<s>/traces per severity.
+            sub = out if len(severities) == 1 else out / f"severity_{sev:g}"
+            records += run_eval(dataclasses.replace(cfg, severity=sev), sub, on_episode)
     wall = time.perf_counter() - t0
     result = report.write_results(
         out,
@@ -230,20 +248,29 @@ def cmd_eval(args: argparse.Namespace) -> int:
     report.print_table(summary, paired_differences(records))
     if not args.no_plots:
         plot_dir = out / "plots"
-        for task in tasks:
-            traces = {}
-            for stage in stages:
-                p = out / "traces" / f"{task}_{stage}_{args.seed}.npz"
-                if p.exists():
-                    traces[stage] = load_trace(p)
-            plots.plot_task_comparison(task, traces, plot_dir / f"{task}_force_stiffness.png")
+        for sev in severities:
+            sub = out if len(severities) == 1 else out / f"severity_{sev:g}"
+            suffix = "" if len(severities) == 1 else f"_severity_{sev:g}"
+            for task in tasks:
+                traces = {}
+                for stage in stages:
+                    p = sub / "traces" / f"{task}_{stage}_{args.seed}.npz"
+                    if p.exists():
+                        traces[stage] = load_trace(p)
+                plots.plot_task_comparison(task, traces, plot_dir / f"{task}_force_stiffness{suffix}.png")
         plots.plot_outcomes(summary, plot_dir / "outcomes.png")
+        if len(severities) > 1:
+            sev_of = {r["policy"]: float(r["severity"]) for r in records if r.get("severity") is not None}
+            plots.plot_robustness(summary, sev_of, plot_dir / "robustness.png")
         print(f"plots: {plot_dir}")
     print(f"results: {out / report.RESULTS_JSON} ({len(result['episodes'])} episodes, {wall:.0f} s)")
     return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if len(args.severity) != 1:
+        print("error: run takes one --severity value", file=sys.stderr)
+        return 2
     from compliantvla.evaluation import plots, report
     from compliantvla.evaluation.protocol import run_episode
     from compliantvla.evaluation.runner import make_coach, make_env, validate_tasks
@@ -261,11 +288,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     render = args.frames_every > 0 or (coach is not None and coach.needs_images)
     env = make_env(args.task, render=render or _policy_spec(args).needs_images)
     try:
-        policy = make_policy(_policy_spec(args), args.task, args.severity, env)
+        policy = make_policy(_policy_spec(args), args.task, args.severity[0], env)
         record, trace, frames = run_episode(env, policy, args.stage, args.seed, coach, _protocol(args))
     finally:
         env.close()
-    record["severity"] = args.severity
+    record["severity"] = args.severity[0]
     np.savez_compressed(
         out / "trace.npz", **{k: np.asarray(v, dtype=str if k == "phase" else None) for k, v in trace.items()}
     )
