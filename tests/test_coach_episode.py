@@ -59,31 +59,37 @@ def _coach_flags(url: str, timeout_s: float) -> list[str]:
 
 
 @pytest.fixture
-def step_timer(monkeypatch: pytest.MonkeyPatch) -> list[float]:
-    """Wall time of every ``Adaptor.on_env_step`` call (where coach advice is collected)."""
+def render_counter(monkeypatch: pytest.MonkeyPatch) -> list[tuple[float, float]]:
+    """(episode time, wall seconds) of every camera render."""
+    calls: list[tuple[float, float]] = []
+    original = WipeBoard.render
+
+    def counted(self: WipeBoard) -> dict:
+        t0 = time.perf_counter()
+        images = original(self)
+        calls.append((self.robot_state().time_s, time.perf_counter() - t0))
+        return images
+
+    monkeypatch.setattr(WipeBoard, "render", counted)
+    return calls
+
+
+@pytest.fixture
+def step_timer(monkeypatch: pytest.MonkeyPatch, render_counter: list) -> list[float]:
+    """Wall time of every ``Adaptor.on_env_step`` call (where coach advice is collected), less the
+    camera renders it triggers for a due request: rendering is the simulator's work, not waiting."""
     durations: list[float] = []
     original = Adaptor.on_env_step
 
     def timed(self: Adaptor, *args, **kwargs) -> None:
+        n_before = len(render_counter)
         t0 = time.perf_counter()
         original(self, *args, **kwargs)
-        durations.append(time.perf_counter() - t0)
+        rendering = sum(dt for _, dt in render_counter[n_before:])
+        durations.append(time.perf_counter() - t0 - rendering)
 
     monkeypatch.setattr(Adaptor, "on_env_step", timed)
     return durations
-
-
-@pytest.fixture
-def render_counter(monkeypatch: pytest.MonkeyPatch) -> list[float]:
-    calls: list[float] = []
-    original = WipeBoard.render
-
-    def counted(self: WipeBoard) -> dict:
-        calls.append(self.robot_state().time_s)
-        return original(self)
-
-    monkeypatch.setattr(WipeBoard, "render", counted)
-    return calls
 
 
 def _expected_filtered_k(
@@ -108,7 +114,7 @@ def _expected_filtered_k(
 
 
 def test_r2_episode_follows_the_servers_advice(
-    tmp_path: Path, step_timer: list[float], render_counter: list[float]
+    tmp_path: Path, step_timer: list[float], render_counter: list[tuple[float, float]]
 ) -> None:
     # first three impedance answers K_A, then K_B for the rest of the episode
     script = script_to_json(
@@ -119,7 +125,20 @@ def test_r2_episode_follows_the_servers_advice(
     with server_process(script, tmp_path) as (url, request_log):
         rc = main(
             [
-                *("run", "--task", "R2", "--seed", "0", "--max-steps", "70", "--frames-every", "0"),
+                # paced at wall time: the fake server's latency is then the same in episode time on
+                # a loaded 2-core CI machine as on an idle one (the sim alone runs 2-5x real time)
+                *(
+                    "run",
+                    "--task",
+                    "R2",
+                    "--seed",
+                    "0",
+                    "--max-steps",
+                    "70",
+                    "--frames-every",
+                    "0",
+                    "--realtime",
+                ),
                 *("--out", str(out), *_coach_flags(url, 2.0)),
             ]
         )

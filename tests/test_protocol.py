@@ -180,3 +180,13 @@ def test_cli_eval_severity_sweep_writes_a_robustness_curve(tmp_path):
     assert (tmp_path / "plots" / "robustness.png").stat().st_size > 10_000
     assert (tmp_path / "severity_1" / "traces" / "R2_adaptor_0.npz").exists()
     assert main(["run", "--task", "R2", "--severity", "0,1", "--out", str(tmp_path / "run")]) == 2
+
+
+def test_realtime_pacing_keeps_episode_time_at_wall_time(env):
+    cfg = ProtocolConfig(max_env_steps=12, realtime=True)
+    rec, _, _ = run_episode(env, stand_in("R2", 0.0), "baseline", 0, None, cfg)
+    assert rec["steps"] == 12
+    # 12 steps of 50 ms: the last step starts no earlier than 0.55 s after the first
+    assert rec["wall_s"] >= 0.55
+    fast, _, _ = run_episode(env, stand_in("R2", 0.0), "baseline", 0, None, ProtocolConfig(max_env_steps=12))
+    assert fast["wall_s"] < rec["wall_s"]

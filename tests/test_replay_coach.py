@@ -102,6 +102,7 @@ def test_coach_specs_are_plain_values_built_per_episode(tmp_path: Path):
     assert spec.needs_images and "NO_SUCH_VAR_X" in json.dumps(spec.describe())
     assert type(make_coach("rules")) is RuleCoach
     assert type(make_coach("scenario")) is ScenarioCoach
+    assert type(make_coach("offline")) is ScenarioCoach  # the default offline coach is v2
     assert make_coach(spec).name == "vlm:m"
     with pytest.raises(ValueError, match="--coach-replay"):
         CoachSpec(kind="replay")

@@ -112,7 +112,7 @@ class Adaptor:
         self.target_pos_base_m = state.tcp_pos_base_m.copy()
         self.target_rot_base = state.tcp_rot_base.copy()
         self.commanded_motion_m = np.zeros(3)
-        self.runner.reset()
+        self.runner.reset(make_input)  # the coach may prepare for this episode's instruction
         self.clamp_events = 0
         first = self.runner.fallback.advise(make_input()) if self.runner.fallback else None
         self.advice = first

@@ -39,6 +39,7 @@ def _protocol(args: argparse.Namespace):
         blend_steps=args.blend_steps,
         max_env_steps=args.max_steps,
         frame_every_steps=getattr(args, "frames_every", 0),
+        realtime=args.realtime,
         adaptor=AdaptorConfig(
             force_limit_n=args.force_limit,
             coach_period_s=args.coach_period,
@@ -124,6 +125,11 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--policy-replay", default=None, help="replay: a .json/.npz chunk recording")
     p.add_argument("--max-steps", type=int, default=None, help="override the task's time limit [env steps]")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace env steps at wall-clock time (a VLM coach or remote policy keeps its real latency)",
+    )
 
 
 def _coach_spec(args: argparse.Namespace):

@@ -149,7 +149,13 @@ class CoachRunner:
         self._wall = wall_clock
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, make_input: Callable[[], CoachInput] | None = None) -> None:
+        """Start an episode: clear the stats and the advice; reset both coaches.
+
+        With ``make_input``, a coach that has ``prepare(inp)`` does its one-off per-episode work
+        now, synchronously (the scenario coach retrieves its scenario for the instruction), so the
+        first reply is as fast as the others and offline runs stay reproducible.
+        """
         self.stats = CoachStats()
         self.advice_log: list[AdviceLogEntry] = []
         self.latest: Advice | None = None
@@ -159,6 +165,9 @@ class CoachRunner:
         for c in (self.coach, self.fallback):
             if c is not None and hasattr(c, "reset"):
                 c.reset()
+        prepare = getattr(self.coach, "prepare", None)
+        if make_input is not None and callable(prepare):
+            prepare(make_input())
 
     # --- scheduling -------------------------------------------------------------------------
 

@@ -60,6 +60,10 @@ class ScenarioCoach(RuleCoach):
         super().reset()
         self.retriever.prepare()
 
+    def prepare(self, inp: CoachInput) -> None:
+        """Retrieve the scenario for this episode's instruction now (called by the runner's reset)."""
+        self.scenario_match(inp.instruction)
+
     @property
     def retriever(self) -> ScenarioRetriever:
         if self._retriever is None:
@@ -72,12 +76,6 @@ class ScenarioCoach(RuleCoach):
             self._match = self.retriever.match(instruction)
             self._match_instruction = instruction
         return self._match
-
-    def _force(self, inp: CoachInput) -> np.ndarray:
-        evidence = getattr(super(), "force_evidence", None)
-        if evidence is not None:
-            return np.asarray(evidence(inp), dtype=float)
-        return np.nan_to_num(np.asarray(inp.wrench_base_n[:3], dtype=float), nan=0.0)
 
     def phase(self, inp: CoachInput) -> tuple[Phase, str]:
         """RuleCoach's phase, with the matched scenario's contact threshold."""
@@ -115,7 +113,7 @@ class ScenarioCoach(RuleCoach):
         k = super().stiffness(phase, scoped)
         if phase is Phase.CONTACT and extra["motion_axis_role"] == "free":
             # forces beyond what the scenario expects: that axis goes to the lowest stiffness too
-            f = np.abs(self._force(inp))
+            f = np.abs(self.force_evidence(inp))
             k[f > m.scenario.force.max_n] = scoped.impedance_range.min_n_per_m
         return inp.impedance_range.clip(k)
 

@@ -45,6 +45,9 @@ class ProtocolConfig:
     blend_steps: int = 0  # rows over which an old chunk cross-fades into the next one
     max_env_steps: int | None = None  # None: the task's limit
     frame_every_steps: int = 0  # >0: keep camera frames every k env steps (episode recordings)
+    # Pace env steps at wall-clock time (episode time = wall time), as on a robot: a VLM coach or a
+    # remote policy then has its real latency in episode time. Off: the sim runs as fast as it can.
+    realtime: bool = False
     adaptor: AdaptorConfig = field(default_factory=AdaptorConfig)
 
 
@@ -128,7 +131,13 @@ def run_episode(
 
     try:
         executor.start(seed)  # policy.reset(seed); a server that is not up ends the episode as error
+        pace_t0 = time.perf_counter()
+        step_period_s = 1.0 / task.control_hz
         for step in range(max_steps):
+            if cfg.realtime:
+                lag = pace_t0 + step * step_period_s - time.perf_counter()
+                if lag > 0:
+                    time.sleep(lag)
             action = executor.next_action(observe)
             if stage == "baseline":
                 wrenches = env.step_baseline(action)
