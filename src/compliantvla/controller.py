@@ -16,6 +16,7 @@ The controller knows nothing about MuJoCo or any simulator: it reads a ``RobotSt
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -77,7 +78,7 @@ def mat_to_quat(rot: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
         q = np.array([(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s])
-    q /= np.linalg.norm(q)
+    q /= math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     return q if q[0] >= 0 else -q
 
 
@@ -103,7 +104,7 @@ def quat_log(q: np.ndarray) -> np.ndarray:
     if q[0] < 0:
         q = -q
     v = q[1:]
-    s = np.linalg.norm(v)
+    s = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     if s < 1e-12:
         return 2.0 * v
     return 2.0 * np.arctan2(s, q[0]) * v / s
@@ -121,8 +122,7 @@ def rotvec_to_mat(rv: np.ndarray) -> np.ndarray:
 
 def orientation_error(rot_desired: np.ndarray, rot: np.ndarray) -> np.ndarray:
     """Rotation vector e (base frame) with R_d = exp(e) R, the shortest rotation."""
-    q_err = quat_mul(mat_to_quat(rot_desired), quat_conj(mat_to_quat(rot)))
-    return quat_log(q_err)
+    return quat_log(mat_to_quat(rot_desired @ rot.T))
 
 
 # --- the controller ------------------------------------------------------------------------------
