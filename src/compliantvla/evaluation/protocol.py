@@ -14,7 +14,7 @@ rule, e.g. the box tipped).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -119,7 +119,7 @@ def run_episode(
         )
 
     if stage == "adaptor":
-        adaptor = Adaptor(coach, task.impedance_range, cfg.adaptor)
+        adaptor = Adaptor(coach, task.impedance_range, adaptor_config_for_rate(cfg.adaptor, task.physics_hz))
         adaptor.reset(env.robot_state(), coach_input)
 
     base_k = getattr(env, "baseline_gains", None)
@@ -234,6 +234,26 @@ def run_episode(
         record["controller_nonfinite_events"] = adaptor.controller.nonfinite_events
         record["stiffness_by_phase"] = stiffness_by_phase(trace)
     return record, trace, frames
+
+
+def adaptor_config_for_rate(config: AdaptorConfig, physics_hz: float) -> AdaptorConfig:
+    """``config`` for a tick of ``1 / physics_hz`` seconds (LIBERO: 500 Hz) with the same behaviour in time.
+
+    The adaptor's defaults are per 1 kHz tick; at another rate the period is set and the per-tick
+    quantities are rescaled so their time constants stay the same: the gain filter coefficient
+    (0.005 per 1 ms: tau = 0.2 s) and the torque rate limit (1 Nm per 1 ms = 1000 Nm/s).
+    """
+    period_s = 1.0 / physics_hz
+    if abs(period_s - config.physics_period_s) < 1e-12:
+        return config
+    ratio = period_s / config.physics_period_s
+    ctrl = config.controller
+    return replace(
+        config,
+        physics_period_s=period_s,
+        gain_filter_per_tick=1.0 - (1.0 - config.gain_filter_per_tick) ** ratio,
+        controller=replace(ctrl, torque_rate_limit_nm_per_tick=ctrl.torque_rate_limit_nm_per_tick * ratio),
+    )
 
 
 def stiffness_by_phase(trace: dict) -> dict[str, dict]:

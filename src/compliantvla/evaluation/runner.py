@@ -39,10 +39,25 @@ class EvalConfig:
         return list(range(self.seed, self.seed + self.episodes))
 
 
+# ManiSkill3 task ids (envs/maniskill.py::MANISKILL_TASKS), listed here so that validating a task
+# list does not import ManiSkill/torch.
+MANISKILL_TASK_IDS = ("T1", "T2", "T2b")
+# LIBERO task ids (envs/libero.py::LIBERO_TASKS; that module imports LIBERO only inside the env).
+LIBERO_TASK_IDS = ("T3", "T4", "T5", "T6", "T7", "T8")
+
+
 def make_env(task_id: str, render: bool = False):
     """The env for a task id (our MuJoCo scenes; LIBERO and ManiSkill plug in here)."""
     from compliantvla.envs.mujoco.tasks import TASKS
 
+    if task_id in MANISKILL_TASK_IDS:  # ManiSkill3 (T1, T2, T2b): imported only when used
+        from compliantvla.envs.maniskill import ManiSkillEnv
+
+        return ManiSkillEnv(task_id, render=render)
+    if task_id in LIBERO_TASK_IDS:  # LIBERO (T3-T8): imported only when used
+        from compliantvla.envs.libero import LiberoEnv
+
+        return LiberoEnv(task_id, render=render)
     try:
         cls = TASKS[task_id]
     except KeyError:
@@ -66,9 +81,12 @@ def _coach_needs_images(spec: str | CoachSpec) -> bool:
 def validate_tasks(tasks: tuple[str, ...]) -> None:
     from compliantvla.envs.mujoco.tasks import TASKS
 
-    unknown = [t for t in tasks if t not in TASKS]
+    unknown = [
+        t for t in tasks if t not in TASKS and t not in MANISKILL_TASK_IDS and t not in LIBERO_TASK_IDS
+    ]
     if unknown:
-        raise ValueError(f"unknown task(s) {', '.join(unknown)}; known tasks: {', '.join(sorted(TASKS))}")
+        known = sorted([*TASKS, *MANISKILL_TASK_IDS, *LIBERO_TASK_IDS])
+        raise ValueError(f"unknown task(s) {', '.join(unknown)}; known tasks: {', '.join(known)}")
 
 
 def _run_block(task: str, stage: str, seeds: list[int], cfg: EvalConfig, trace_dir: str | None) -> list[dict]:

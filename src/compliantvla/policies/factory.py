@@ -110,7 +110,10 @@ def make_policy(spec: PolicySpec, task_id: str, severity: float = 1.0, env: Any 
         assert spec.replay_path is not None
         return ReplayPolicy.from_file(spec.replay_path)
     task = getattr(env, "task", None)
-    rotate_180 = getattr(task, "benchmark", "mujoco") == "libero"
+    # LIBERO renders come out upside down; envs/libero.py already rotates them by 180 degrees
+    # (Observation images are upright, envs/base.py), so only an env that says otherwise is rotated
+    upright = getattr(env, "images_upright", False)
+    rotate_180 = getattr(task, "benchmark", "mujoco") == "libero" and not upright
     backoff = {"connect_backoff_s": 0.5, "connect_backoff_max_s": 4.0}
     if spec.kind == "openpi":
         from compliantvla.policies.openpi import OpenPIClient, libero_obs_to_openpi
@@ -140,11 +143,12 @@ def make_policy(spec: PolicySpec, task_id: str, severity: float = 1.0, env: Any 
     # rdt
     from compliantvla.policies.rdt import RDTClient, mujoco_forward_kinematics
 
+    fk = getattr(env, "forward_kinematics", None)  # ManiSkill envs: the Panda's own FK
     model = getattr(env, "model", None)
-    if model is None:
-        raise ValueError("--policy rdt needs an env with a MuJoCo model for the forward kinematics")
+    if fk is None and model is None:
+        raise ValueError("--policy rdt needs an env with a MuJoCo model or forward_kinematics()")
     return RDTClient(
-        mujoco_forward_kinematics(model),
+        fk if fk is not None else mujoco_forward_kinematics(model),
         spec.host,
         spec.resolved_port,
         api_key=_api_key(spec),
