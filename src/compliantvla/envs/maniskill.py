@@ -49,6 +49,7 @@ on Debian 12 the lavapipe driver from bookworm-backports (``mesa-vulkan-drivers`
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,6 +59,11 @@ from compliantvla.coach.base import ImpedanceRange
 from compliantvla.controller import RobotState, mat_to_quat, quat_log
 from compliantvla.envs.base import Observation, TaskSpec
 from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
+
+# SAPIEN's pinocchio wrapper (mass matrix, Coriolis: called every tick) and ManiSkill's agent emit
+# numpy-2 / pinocchio deprecation warnings on every call: ~150 per env step, which costs time.
+for _module in ("sapien.wrapper.pinocchio_model", "mani_skill.agents.base_agent"):
+    warnings.filterwarnings("ignore", category=DeprecationWarning, module=_module)
 
 SIM_FREQ_HZ = 1000.0
 CONTROL_FREQ_HZ = 20.0
