@@ -174,6 +174,10 @@ class ScriptedPolicy:
                 stage += 1
             rot = np.clip(rot_err / ROTATION_SCALE_RAD, -0.2, 0.2)
             rows.append(np.concatenate([delta / POSITION_SCALE_M, rot, [wp.gripper]]))
+        return self.finish_chunk(rows)
+
+    def finish_chunk(self, rows: list[np.ndarray]) -> ActionChunk:
+        """Apply the chunk-level imperfections (noise, clipping, latency) to planned rows."""
         actions = np.array(rows)
         if self.imperfections.noise_sigma:
             actions[:, :3] += self.rng.normal(0.0, self.imperfections.noise_sigma, (self.horizon, 3))

@@ -94,18 +94,7 @@ class PoseScriptedPolicy(ScriptedPolicy):
             rows.append(
                 np.concatenate([delta / POSITION_SCALE_M, rot_row / ROTATION_SCALE_RAD, [wp.gripper]])
             )
-        actions = np.array(rows)
-        if self.imperfections.noise_sigma:
-            actions[:, :3] += self.rng.normal(0.0, self.imperfections.noise_sigma, (self.horizon, 3))
-        actions[:, :6] = np.clip(actions[:, :6], -1.0, 1.0)
-        lat = min(
-            self.imperfections.latency, self.horizon, 0 if self._pending is None else len(self._pending)
-        )
-        if lat:
-            actions = np.concatenate([self._pending[:lat], actions[: self.horizon - lat]])
-        self._pending = actions[self.replan_steps :].copy() if self.replan_steps < self.horizon else None
-        self.stage_steps += self.replan_steps
-        return ActionChunk(actions, info={"stage": self.stage})
+        return self.finish_chunk(rows)
 
 
 def carry_target(
