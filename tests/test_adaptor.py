@@ -120,3 +120,21 @@ def test_adaptor_gain_pipeline(env):
     assert np.allclose(ad.gains.damping_ns_per_m, 2 * 0.7 * np.sqrt(ad.k_final * m_eff))
     assert np.allclose(ad.gains.rot_stiffness_nm_per_rad, 0.15 * ad.k_final)
     assert np.all(np.isfinite(tau))
+
+
+def test_lockstep_delivers_instant_coaches_at_the_same_episode_time():
+    class Instantish(SleepyCoach):
+        deterministic = True
+
+    fast = Instantish(0.05)  # a loaded machine: the "instant" coach needs 50 ms of wall time
+    runner = CoachRunner(fast, fallback=None, min_latency_s=0.05, lockstep_s=0.5)
+    runner.maybe_request(0.0, make_input)
+    runner.poll(0.05)  # waits (sim paused) for the in-process coach: delivered one env step later
+    assert runner.latest is not None and runner.latest.time_s == 0.0
+    # a remote/slow coach never gets lockstep, even when asked for
+    slow = CoachRunner(SleepyCoach(0.3), fallback=None, min_latency_s=0.05, lockstep_s=0.5)
+    assert slow.lockstep_s == 0.0
+    slow.maybe_request(0.0, make_input)
+    t0 = time.perf_counter()
+    slow.poll(0.05)
+    assert time.perf_counter() - t0 < 0.05 and slow.latest is None

@@ -56,6 +56,9 @@ class AdaptorConfig:
     coach_period_s: float = 0.5
     coach_timeout_s: float = 5.0
     coach_grace_s: float = 2.0
+    # Simulation only: wall seconds an env step may give an instant in-process coach to finish
+    # (``CoachRunner.lockstep_s``), for runs that reproduce on a loaded machine. 0 on a robot.
+    coach_lockstep_s: float = 0.0
     controller: ControllerConfig = field(default_factory=ControllerConfig)
 
 
@@ -78,6 +81,7 @@ class Adaptor:
             period_s=cfg.coach_period_s,
             timeout_s=cfg.coach_timeout_s,
             grace_s=cfg.coach_grace_s,
+            lockstep_s=cfg.coach_lockstep_s,
         )
         self.controller = ImpedanceController(cfg.controller)
         self._alpha_recover = imp.FirstOrderFilter.coefficient_for(

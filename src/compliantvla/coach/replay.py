@@ -80,6 +80,7 @@ class ReplayCoach:
     """A Coach that answers from a recorded advice log (see the module docstring)."""
 
     needs_images: bool = False
+    deterministic: bool = True  # instant and in-process: eval may run it in lockstep
 
     def __init__(self, entries: Sequence[Mapping[str, Any]], name: str = "replay") -> None:
         parsed = []

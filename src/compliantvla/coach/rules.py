@@ -65,6 +65,7 @@ class RuleCoach:
     phase_fraction: dict[Phase, float] = field(default_factory=lambda: dict(DEFAULT_PHASE_FRACTION))
     name: str = "offline-rules-v1"
     needs_images: bool = False
+    deterministic: bool = True  # instant and in-process: eval may run it in lockstep
     _last_contact_time_s: float | None = None
     _last_contact_dir: np.ndarray = field(default_factory=lambda: np.zeros(3))
     _primary: int | None = None

@@ -139,6 +139,7 @@ class CoachRunner:
         grace_s: float = 2.0,
         min_latency_s: float = 0.05,
         wall_clock: Callable[[], float] = time.monotonic,
+        lockstep_s: float = 0.0,
     ) -> None:
         self.coach = coach
         self.fallback = fallback
@@ -147,6 +148,8 @@ class CoachRunner:
         self.grace_s = grace_s
         self.min_latency_s = min_latency_s
         self._wall = wall_clock
+        # >0 only in simulation for coaches that declare ``deterministic = True`` (see ``poll``).
+        self.lockstep_s = lockstep_s if getattr(coach, "deterministic", False) else 0.0
         self.reset()
 
     def reset(self, make_input: Callable[[], CoachInput] | None = None) -> None:
@@ -209,6 +212,11 @@ class CoachRunner:
         req = self._pending
         if req is None:
             return
+        if self.lockstep_s > 0 and time_s - req.inp.time_s >= self.min_latency_s - 1e-9:
+            # Simulation only, instant in-process coaches (``deterministic = True``): give the worker
+            # thread up to ``lockstep_s`` of wall time so a loaded machine delivers the advice at
+            # the same episode time as an idle one. The sim is paused meanwhile, no tick is late.
+            req.done.wait(self.lockstep_s)
         if req.done.is_set():
             if time_s - req.inp.time_s < self.min_latency_s - 1e-9:
                 return

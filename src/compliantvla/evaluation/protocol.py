@@ -48,6 +48,7 @@ class ProtocolConfig:
     # Pace env steps at wall-clock time (episode time = wall time), as on a robot: a VLM coach or a
     # remote policy then has its real latency in episode time. Off: the sim runs as fast as it can.
     realtime: bool = False
+    coach_lockstep_s: float = 0.5  # see AdaptorConfig.coach_lockstep_s; unused with realtime
     adaptor: AdaptorConfig = field(default_factory=AdaptorConfig)
 
 
@@ -119,7 +120,10 @@ def run_episode(
         )
 
     if stage == "adaptor":
-        adaptor = Adaptor(coach, task.impedance_range, adaptor_config_for_rate(cfg.adaptor, task.physics_hz))
+        adaptor_cfg = adaptor_config_for_rate(cfg.adaptor, task.physics_hz)
+        if not cfg.realtime:  # the sim is paused between env steps: offline coaches run in lockstep
+            adaptor_cfg = replace(adaptor_cfg, coach_lockstep_s=cfg.coach_lockstep_s)
+        adaptor = Adaptor(coach, task.impedance_range, adaptor_cfg)
         adaptor.reset(env.robot_state(), coach_input)
 
     base_k = getattr(env, "baseline_gains", None)

@@ -89,7 +89,15 @@ def validate_tasks(tasks: tuple[str, ...]) -> None:
         raise ValueError(f"unknown task(s) {', '.join(unknown)}; known tasks: {', '.join(known)}")
 
 
-def _run_block(task: str, stage: str, seeds: list[int], cfg: EvalConfig, trace_dir: str | None) -> list[dict]:
+def _run_block(
+    task: str,
+    stage: str,
+    seeds: list[int],
+    cfg: EvalConfig,
+    trace_dir: str | None,
+    on_episode: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Episodes of one (task, stage) on one env instance (built once: LIBERO takes ~5 s)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
     coach_images = stage == "adaptor" and _coach_needs_images(cfg.coach)
@@ -110,6 +118,8 @@ def _run_block(task: str, stage: str, seeds: list[int], cfg: EvalConfig, trace_d
                     **{k: np.asarray(v, dtype=str if k == "phase" else None) for k, v in trace.items()},
                 )
             out.append(record)
+            if on_episode:
+                on_episode(record)
     finally:
         env.close()
     return out
@@ -137,11 +147,7 @@ def run_eval(
     records: list[dict] = []
     if cfg.workers <= 1:
         for task, stage, block in blocks:
-            for seed in block:
-                recs = _run_block(task, stage, [seed], cfg, trace_dir)
-                records.extend(recs)
-                if on_episode:
-                    on_episode(recs[0])
+            records.extend(_run_block(task, stage, block, cfg, trace_dir, on_episode))
     else:
         # One seed per job keeps the progress bar live; envs are rebuilt per job (~0.3 s).
         with ProcessPoolExecutor(max_workers=cfg.workers) as pool:
