@@ -151,15 +151,7 @@ class ScriptedPolicy:
             self.home_rot = obs.ee_rot_base.copy()
         waypoints = self.plan(obs)
         p = obs.ee_pos_base_m.copy()
-        # Progress is judged on the stand-in's belief (biased waypoint, no overshoot).
-        while self.stage < len(waypoints):
-            wp = waypoints[self.stage]
-            reached = np.linalg.norm(p - (wp.pos + self.bias_m)) <= wp.tol_m
-            if reached or self.stage_steps >= wp.max_steps:
-                self.stage += 1
-                self.stage_steps = 0
-                continue
-            break
+        self.advance_stage(waypoints, p)
         rot_err = orientation_error(self.home_rot, obs.ee_rot_base)
         rows = []
         stage, pred = self.stage, p.copy()
@@ -175,6 +167,19 @@ class ScriptedPolicy:
             rot = np.clip(rot_err / ROTATION_SCALE_RAD, -0.2, 0.2)
             rows.append(np.concatenate([delta / POSITION_SCALE_M, rot, [wp.gripper]]))
         return self.finish_chunk(rows)
+
+    def advance_stage(self, waypoints: list[Waypoint], pos: np.ndarray) -> None:
+        """Skip the waypoints already reached from ``pos``, or tried for their ``max_steps``.
+
+        Progress is judged on the stand-in's belief (biased waypoint, no overshoot).
+        """
+        while self.stage < len(waypoints):
+            wp = waypoints[self.stage]
+            reached = np.linalg.norm(pos - (wp.pos + self.bias_m)) <= wp.tol_m
+            if not (reached or self.stage_steps >= wp.max_steps):
+                return
+            self.stage += 1
+            self.stage_steps = 0
 
     def finish_chunk(self, rows: list[np.ndarray]) -> ActionChunk:
         """Apply the chunk-level imperfections (noise, clipping, latency) to planned rows."""

@@ -64,14 +64,7 @@ class PoseScriptedPolicy(ScriptedPolicy):
     def infer(self, obs) -> ActionChunk:
         waypoints = self.plan(obs)
         p = obs.ee_pos_base_m.copy()
-        while self.stage < len(waypoints):
-            wp = waypoints[self.stage]
-            reached = np.linalg.norm(p - (wp.pos + self.bias_m)) <= wp.tol_m
-            if reached or self.stage_steps >= wp.max_steps:
-                self.stage += 1
-                self.stage_steps = 0
-                continue
-            break
+        self.advance_stage(waypoints, p)
         rows = []
         stage, pred, pred_rot = self.stage, p.copy(), obs.ee_rot_base.copy()
         for _ in range(self.horizon):
