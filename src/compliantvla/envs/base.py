@@ -70,6 +70,34 @@ class Observation:
     privileged: dict[str, Any] = field(default_factory=dict)
     joint_pos_rad: np.ndarray | None = None  # arm joint positions (RDT-style policies need them)
 
+    @classmethod
+    def from_robot_state(
+        cls,
+        s: RobotState,
+        *,
+        step: int,
+        time_s: float,
+        instruction: str,
+        gripper_opening_m: float,
+        state: np.ndarray,
+        images: dict[str, np.ndarray],
+        privileged: dict[str, Any],
+    ) -> Observation:
+        """An observation whose pose, wrench and joints are copies of ``s`` (backends reuse ``s``)."""
+        return cls(
+            step=step,
+            time_s=time_s,
+            instruction=instruction,
+            ee_pos_base_m=s.tcp_pos_base_m.copy(),
+            ee_rot_base=s.tcp_rot_base.copy(),
+            gripper_opening_m=gripper_opening_m,
+            wrench_base_n=s.wrench_base_n.copy(),
+            state=state,
+            images=images,
+            privileged=privileged,
+            joint_pos_rad=s.q_rad.copy(),
+        )
+
 
 @runtime_checkable
 class Env(Protocol):

@@ -336,18 +336,15 @@ class LiberoEnv:
 
     def observe(self, images: bool = False) -> Observation:
         s = self.robot_state()
-        return Observation(
+        return Observation.from_robot_state(
+            s,
             step=self.step_count,
             time_s=float(self.data.time),
             instruction=self.task.instruction,
-            ee_pos_base_m=s.tcp_pos_base_m.copy(),
-            ee_rot_base=s.tcp_rot_base.copy(),
             gripper_opening_m=s.gripper_opening_m,
-            wrench_base_n=s.wrench_base_n.copy(),
             state=self.openpi_state(),
             images=self.render() if images else {},
             privileged=self.privileged(),
-            joint_pos_rad=s.q_rad.copy(),
         )
 
     def render(self) -> dict[str, np.ndarray]:

@@ -470,18 +470,15 @@ class ManiSkillEnv:
     def observe(self, images: bool = False) -> Observation:
         s = self.robot_state()
         fingers = np.asarray(self._art.get_qpos(), dtype=np.float64)[7:9]
-        return Observation(
+        return Observation.from_robot_state(
+            s,
             step=self.step_count,
             time_s=self._time_s,
             instruction=self.task.instruction,
-            ee_pos_base_m=s.tcp_pos_base_m.copy(),
-            ee_rot_base=s.tcp_rot_base.copy(),
             gripper_opening_m=float(fingers.sum()),
-            wrench_base_n=s.wrench_base_n.copy(),
             state=np.concatenate([s.tcp_pos_base_m, quat_log(mat_to_quat(s.tcp_rot_base)), fingers]),
             images=self.render() if images else {},
             privileged=self.privileged(),
-            joint_pos_rad=s.q_rad.copy(),
         )
 
     def render(self) -> dict[str, np.ndarray]:

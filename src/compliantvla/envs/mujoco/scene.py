@@ -283,18 +283,15 @@ class FrankaScene:
         s = self.robot_state()
         rotvec = quat_log(mat_to_quat(s.tcp_rot_base))
         fingers = self.data.qpos[self._finger_qpos].copy()
-        return Observation(
+        return Observation.from_robot_state(
+            s,
             step=self.step_count,
             time_s=float(self.data.time),
             instruction=self.task.instruction,
-            ee_pos_base_m=s.tcp_pos_base_m.copy(),
-            ee_rot_base=s.tcp_rot_base.copy(),
             gripper_opening_m=float(fingers.sum()),
-            wrench_base_n=s.wrench_base_n.copy(),
             state=np.concatenate([s.tcp_pos_base_m, rotvec, fingers]),
             images=self.render() if images else {},
             privileged=self.privileged(),
-            joint_pos_rad=s.q_rad.copy(),
         )
 
     # --- rendering -----------------------------------------------------------------------------
