@@ -12,12 +12,11 @@ import numpy as np
 import pytest
 
 from compliantvla.adaptor import AdaptorConfig
-from compliantvla.evaluation.protocol import adaptor_config_for_rate
 
 
 def test_adaptor_config_keeps_time_constants_at_500_hz() -> None:
     base = AdaptorConfig()
-    cfg = adaptor_config_for_rate(base, 500.0)
+    cfg = base.for_physics_rate(500.0)
     assert cfg.physics_period_s == pytest.approx(0.002)
     # one 2 ms tick filters as much as two 1 ms ticks; the rate limit per second is unchanged
     one_ms_twice = 1.0 - (1.0 - base.gain_filter_per_tick) ** 2
@@ -25,7 +24,7 @@ def test_adaptor_config_keeps_time_constants_at_500_hz() -> None:
     assert cfg.controller.torque_rate_limit_nm_per_tick == pytest.approx(
         2.0 * base.controller.torque_rate_limit_nm_per_tick
     )
-    assert adaptor_config_for_rate(base, 1000.0) is base
+    assert base.for_physics_rate(1000.0) is base
 
 
 def test_task_registry_knows_libero_ids_without_importing_libero() -> None:

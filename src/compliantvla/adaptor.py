@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -60,6 +60,26 @@ class AdaptorConfig:
     # (``CoachRunner.lockstep_s``), for runs that reproduce on a loaded machine. 0 on a robot.
     coach_lockstep_s: float = 0.0
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+    def for_physics_rate(self, physics_hz: float) -> AdaptorConfig:
+        """This config for a tick of ``1 / physics_hz`` s (LIBERO: 500 Hz), same behaviour in time.
+
+        The per-tick quantities are rescaled so their time constants stay the same: the gain filter
+        coefficient (0.005 per 1 ms: tau = 0.2 s) and the torque rate limit (1 Nm per 1 ms).
+        """
+        period_s = 1.0 / physics_hz
+        if abs(period_s - self.physics_period_s) < 1e-12:
+            return self
+        ratio = period_s / self.physics_period_s
+        ctrl = self.controller
+        return replace(
+            self,
+            physics_period_s=period_s,
+            gain_filter_per_tick=1.0 - (1.0 - self.gain_filter_per_tick) ** ratio,
+            controller=replace(
+                ctrl, torque_rate_limit_nm_per_tick=ctrl.torque_rate_limit_nm_per_tick * ratio
+            ),
+        )
 
 
 class Adaptor:

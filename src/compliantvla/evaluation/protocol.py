@@ -120,7 +120,7 @@ def run_episode(
         )
 
     if stage == "adaptor":
-        adaptor_cfg = adaptor_config_for_rate(cfg.adaptor, task.physics_hz)
+        adaptor_cfg = cfg.adaptor.for_physics_rate(task.physics_hz)
         if not cfg.realtime:  # the sim is paused between env steps: offline coaches run in lockstep
             adaptor_cfg = replace(adaptor_cfg, coach_lockstep_s=cfg.coach_lockstep_s)
         adaptor = Adaptor(coach, task.impedance_range, adaptor_cfg)
@@ -238,26 +238,6 @@ def run_episode(
         record["controller_nonfinite_events"] = adaptor.controller.nonfinite_events
         record["stiffness_by_phase"] = stiffness_by_phase(trace)
     return record, trace, frames
-
-
-def adaptor_config_for_rate(config: AdaptorConfig, physics_hz: float) -> AdaptorConfig:
-    """``config`` for a tick of ``1 / physics_hz`` seconds (LIBERO: 500 Hz) with the same behaviour in time.
-
-    The adaptor's defaults are per 1 kHz tick; at another rate the period is set and the per-tick
-    quantities are rescaled so their time constants stay the same: the gain filter coefficient
-    (0.005 per 1 ms: tau = 0.2 s) and the torque rate limit (1 Nm per 1 ms = 1000 Nm/s).
-    """
-    period_s = 1.0 / physics_hz
-    if abs(period_s - config.physics_period_s) < 1e-12:
-        return config
-    ratio = period_s / config.physics_period_s
-    ctrl = config.controller
-    return replace(
-        config,
-        physics_period_s=period_s,
-        gain_filter_per_tick=1.0 - (1.0 - config.gain_filter_per_tick) ** ratio,
-        controller=replace(ctrl, torque_rate_limit_nm_per_tick=ctrl.torque_rate_limit_nm_per_tick * ratio),
-    )
 
 
 def stiffness_by_phase(trace: dict) -> dict[str, dict]:
