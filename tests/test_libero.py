@@ -76,8 +76,8 @@ def test_observation_frames_and_openpi_state(t4_env) -> None:
     world_tcp = env.data.site_xpos[env.model.site("gripper0_grip_site").id]
     np.testing.assert_allclose(obs.ee_pos_base_m, env.world_R_base.T @ (world_tcp - env.world_p_base))
     assert abs(obs.ee_pos_base_m[2] - world_tcp[2]) > 0.5  # the base sits ~0.9 m above the world origin
-    # openpi's state is robosuite's own observables, in the world frame
-    rs_obs = env.robosuite_env._get_observations(force_update=True)
+    # openpi's state is robosuite's own observables (what env.step returns), in the world frame
+    rs_obs = env.robosuite_env._get_observations()
     from robosuite.utils.transform_utils import quat2axisangle
 
     ref = np.concatenate(
@@ -222,3 +222,38 @@ def test_openpi_client_does_not_rotate_the_libero_envs_upright_images() -> None:
     assert LiberoEnv.images_upright is True
     assert ours.obs_adapter.keywords["rotate_180"] is False
     assert raw.obs_adapter.keywords["rotate_180"] is True
+
+
+def test_openpi_observation_parity_with_openpis_own_libero_example(tmp_path) -> None:
+    """What our backend sends an openpi server equals, key by key and pixel by pixel, what openpi's
+    ``examples/libero/main.py`` builds from the same env state (both sides: tests/libero_parity.py,
+    each in its own process: one rendering LIBERO env per process)."""
+    pytest.importorskip("libero.libero")
+    pytest.importorskip("openpi_client")
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).with_name("libero_parity.py")
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", "OPENBLAS_NUM_THREADS": "1"}
+    for side in ("reference", "ours"):
+        out = str(tmp_path / f"{side}.npz")
+        subprocess.run([sys.executable, str(script), side, out], env=env, check=True, timeout=300)
+    sys.path.insert(0, str(script.parent))
+    try:
+        import libero_parity
+    finally:
+        sys.path.remove(str(script.parent))
+    ref, ours = libero_parity.load(tmp_path / "reference.npz"), libero_parity.load(tmp_path / "ours.npz")
+    assert len(ours) == len(ref) == 1 + len(libero_parity.ACTIONS)
+    moved = np.linalg.norm(ref[-1]["observation/state"][:3] - ref[0]["observation/state"][:3])
+    assert moved > 0.01  # the sequence really moves the arm: parity in motion, not only at rest
+    for i, (r, o) in enumerate(zip(ref, ours, strict=True)):
+        for key in libero_parity.KEYS:
+            if key == "prompt":
+                assert str(o[key]) == str(r[key]) == "open the middle drawer of the cabinet"
+                continue
+            assert o[key].dtype == r[key].dtype and o[key].shape == r[key].shape, (i, key)
+            np.testing.assert_array_equal(o[key], r[key], err_msg=f"observation {i}, {key}")
+    assert ref[0]["observation/image"].shape == (224, 224, 3)

@@ -32,10 +32,15 @@ gripper's weight (~5 N) is removed in the world frame after rotating the reading
 sensor frame (so the bias rotates with the hand) and the sign flipped: the result is the external
 force on the end effector, base frame, ~0 in free space at rest (envs/base.py).
 
-Images (only when built with ``render=True``): robosuite renders upside down (OpenGL origin);
-``render()`` returns them rotated by 180 degrees (``raw[::-1, ::-1]``, exactly what openpi's
-``examples/libero/main.py`` sends), i.e. upright as ``Observation`` promises, at 256x256, the
-resolution openpi renders LIBERO at (its client resizes with padding to 224).
+Images (only when built with ``render=True``): the two cameras are robosuite camera observables,
+rendered inside ``env.step`` on robosuite's schedule exactly as in openpi's ``OffScreenRenderEnv``
+(and, in the adaptor stage, by ``tick()`` calling the same observable update). robosuite renders
+upside down (OpenGL origin); ``camera_images()`` returns them rotated by 180 degrees
+(``raw[::-1, ::-1]``, exactly what openpi's ``examples/libero/main.py`` sends), i.e. upright as
+``Observation`` promises, at 256x256, the resolution openpi renders LIBERO at (its client resizes
+with padding to 224). The observation openpi's client sends from them equals, key by key and pixel
+by pixel, what openpi's example builds (``tests/libero_parity.py``). Rendering costs ~0.1-0.3 s per
+env step, so an eval renders only when a policy or coach needs images.
 
 Instruction: the prompt is the benchmark task's language (``task.language``, derived from the BDDL
 file name), which is what openpi's and OpenVLA-OFT's LIBERO evaluations send; the BDDL file's own
@@ -127,7 +132,9 @@ class LiberoEnv:
         self._env = ControlEnv(
             bddl_file_name=bddl,
             controller="OSC_POSE",
-            use_camera_obs=False,  # images on demand (render()), never inside env.step
+            # cameras are robosuite observables, sampled inside env.step exactly as in openpi's
+            # OffScreenRenderEnv (see observe()); none at all without rendering
+            use_camera_obs=render,
             has_renderer=False,
             has_offscreen_renderer=render,
             camera_names=list(CAMERAS.values()),
@@ -291,6 +298,8 @@ class LiberoEnv:
     def tick(self) -> None:
         self._mj.mj_step2(self.model, self.data)
         self._mj.mj_step1(self.model, self.data)
+        # robosuite's observables sample on its schedule, as after each physics step of env.step
+        self._env.env._update_observables()
 
     def end_step(self) -> None:
         """After an env step driven through the tick interface: LIBERO's per-step object states."""
@@ -300,12 +309,20 @@ class LiberoEnv:
     # --- observation ---------------------------------------------------------------------------------
 
     def openpi_state(self) -> np.ndarray:
-        """openpi's LIBERO state: eef pos (world), axis-angle of the hand quat, finger qpos (8,)."""
-        d = self.data
-        wxyz = d.xquat[self._hand_body]
-        xyzw = np.array([wxyz[1], wxyz[2], wxyz[3], wxyz[0]])
+        """openpi's LIBERO state: eef pos (world), axis-angle of the hand quat, finger qpos (8,).
+
+        Read from robosuite's observables, as openpi's example reads them from ``env.step``'s
+        observation: they are sampled on robosuite's ``Observable.update`` schedule from the
+        kinematics MuJoCo holds at that physics step, so they trail the sim state slightly
+        (measured: 0.4 mm, about two 2 ms physics steps, behind the TCP moving at 10 cm/s).
+        """
+        o = self._env.env._observables
         return np.concatenate(
-            [d.site_xpos[self._tcp], _quat_xyzw_to_axisangle(xyzw), d.qpos[self._finger_qpos]]
+            [
+                o["robot0_eef_pos"].obs,
+                _quat_xyzw_to_axisangle(o["robot0_eef_quat"].obs),
+                o["robot0_gripper_qpos"].obs,
+            ]
         )
 
     def privileged(self) -> dict[str, Any]:
@@ -343,12 +360,20 @@ class LiberoEnv:
             instruction=self.task.instruction,
             gripper_opening_m=s.gripper_opening_m,
             state=self.openpi_state(),
-            images=self.render() if images else {},
+            images=self.camera_images() if images else {},
             privileged=self.privileged(),
         )
 
+    def camera_images(self) -> dict[str, np.ndarray]:
+        """Overview and wrist RGB as the policy sees them: robosuite's camera observables (sampled
+        on the schedule of ``openpi_state``), 256x256 uint8, rotated 180 degrees (upright)."""
+        if not self._render_enabled:
+            return {}
+        o = self._env.env._observables
+        return {key: np.ascontiguousarray(o[f"{cam}_image"].obs[::-1, ::-1]) for key, cam in CAMERAS.items()}
+
     def render(self) -> dict[str, np.ndarray]:
-        """Overview and wrist RGB, 256x256 uint8, rotated 180 degrees from robosuite's raw renders."""
+        """Overview and wrist RGB of the current sim state (rendered now), as ``camera_images``."""
         if not self._render_enabled:
             return {}
         out = {}
