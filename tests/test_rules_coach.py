@@ -108,3 +108,15 @@ def test_payload_weight_is_not_contact_and_a_blocked_motion_is():
     # commanded 20 cm/s, not moving, only 2 N measured: blocked by something -> contact
     a = c.advise(inp(0.0, force=(-2.0, 0, 0), motion=(0.01, 0, 0), velocity=(0.0, 0, 0)))
     assert a.phase is Phase.CONTACT and "moving 0 cm/s" in a.reason
+
+
+def test_a_force_peak_alone_does_not_make_a_slow_motion_blocked():
+    """Accelerating the hand peaks the wrist force at ~1 N in free space; with the force back at 0
+    a slowly following arm is not blocked (LIBERO's heavy arm follows at ~15 % of the command)."""
+    c = RuleCoach()
+    i = inp(0.0, force=(0.1, 0, 0), motion=(0.034, 0, 0), velocity=(0.09, 0, 0))
+    i.extra["force_peak_n"] = np.array([1.5, 0.0, 0.0])
+    assert c.advise(i).phase is not Phase.CONTACT
+    c.reset()
+    i = inp(0.0, force=(2.0, 0, 0), motion=(0.034, 0, 0), velocity=(0.09, 0, 0))
+    assert c.advise(i).phase is Phase.CONTACT  # the same motion against 2 N now: blocked

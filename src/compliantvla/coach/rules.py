@@ -2,10 +2,11 @@
 
 Phase (from the wrench, EE velocity, gripper state and the commanded motion):
 
-- ``Contact``: the motion is blocked (commanded > 2 cm/s, measured EE speed < 20 % of it, |F| >
-  ``touch_n``), or |F| >= ``contact_n`` (3 N), judged on the larger of the instantaneous wrench and the
-  peak since the last query; or a contact within ``contact_hold_s`` (1 s) while the commanded
-  motion does not lead away from it (a wiping stroke skipping over the surface stays in Contact).
+- ``Contact``: the motion is blocked (commanded > 2 cm/s, measured EE speed < 20 % of it, the
+  wrench now > ``touch_n``), or |F| >= ``contact_n`` (3 N), judged on the larger of the
+  instantaneous wrench and the peak since the last query; or a contact within ``contact_hold_s``
+  (1 s) while the commanded motion does not lead away from it (a wiping stroke skipping over the
+  surface stays in Contact).
 - A closed gripper with a light, straight-down force (< ``payload_max_n``) is carrying a payload:
   its weight is not contact.
 - ``Retreat``: no contact now, a contact within the last ``retreat_window_s`` and the commanded
@@ -96,7 +97,12 @@ class RuleCoach:
             # A held object's weight pulls the wrist straight down: that is a payload, not contact.
             fn = 0.0
         v = np.nan_to_num(np.asarray(inp.ee_velocity_m_per_s, dtype=float), nan=0.0)
-        blocked = speed > 0.02 and float(np.linalg.norm(v)) < 0.2 * speed and fn > self.touch_n
+        # Blocked motion is a lasting state: judged on the wrench now, not on the peak since the last
+        # query (accelerating the hand's own inertia peaks at ~1 N; the sensor compensates only its
+        # weight). Measured on LIBERO: peaks called free-space reaching "blocked" and softened it.
+        f_now = np.nan_to_num(np.asarray(inp.wrench_base_n[:3], dtype=float), nan=0.0)
+        fn_now = 0.0 if fn == 0.0 else float(np.linalg.norm(f_now))
+        blocked = speed > 0.02 and float(np.linalg.norm(v)) < 0.2 * speed and fn_now > self.touch_n
         if blocked and fn < self.contact_n:
             self._last_contact_time_s = inp.time_s
             self._last_contact_dir = f / fn
