@@ -69,6 +69,25 @@ def test_t4_spec_language_and_limits(t4_env) -> None:
     assert len(t4_env.init_states) == 50
 
 
+def test_episode_depends_on_its_seed_only_not_on_earlier_episodes() -> None:
+    """LIBERO re-samples fixture placement at every hard reset (T8's microwave moved up to 1.8 cm
+    between resets of init state 2, seeded or not): the env keeps its first reset's placement."""
+    pytest.importorskip("libero.libero")
+    from compliantvla.envs.libero import LiberoEnv
+
+    env = LiberoEnv("T8", render=False)
+    try:
+        env.reset(2)
+        first = env.model.body_pos.copy(), env.data.qpos.copy()
+        env.reset(0)
+        env.reset(1)
+        env.reset(2)
+        np.testing.assert_array_equal(env.model.body_pos, first[0])
+        np.testing.assert_array_equal(env.data.qpos, first[1])
+    finally:
+        env.close()
+
+
 def test_observation_frames_and_openpi_state(t4_env) -> None:
     obs = t4_env.reset(3)
     env = t4_env

@@ -15,8 +15,9 @@ Two stages on one robosuite env, as ``envs/base.py`` describes:
 Physics is LIBERO's 500 Hz in both stages (``TaskSpec.physics_hz`` = 500): changing the timestep
 would change the baseline's dynamics and contacts, which the protocol must not do.
 
-Episodes: ``reset(seed)`` loads the suite's fixed init state number ``seed % 50`` (the episode
-index, as LIBERO's and openpi's evaluations do), then runs 10 settle steps of the no-op action
+Episodes: ``reset(seed)`` re-seeds the env (openpi's seed 7), keeps the fixtures where this env's
+first reset placed them (``reset``), loads the suite's fixed init state number ``seed % 50`` (the
+episode index, as LIBERO's and openpi's evaluations do), then runs 10 settle steps of the no-op action
 ``[0]*6 + [-1]`` through OSC in both stages. Time limits are the suite's (spatial 220, goal 300,
 libero_10 520 env steps, after the settle steps).
 
@@ -163,6 +164,7 @@ class LiberoEnv:
         self.init_state_index = 0
         self._wrench_log: list[np.ndarray] | None = None
         self._bound_sim: Any = None
+        self._fixture_pose: tuple[np.ndarray, np.ndarray] | None = None
 
     # --- binding to the (re)built sim: robosuite rebuilds model, sim and robots on each reset ----
 
@@ -214,7 +216,19 @@ class LiberoEnv:
 
     def reset(self, seed: int) -> Observation:
         self.init_state_index = int(seed) % len(self.init_states)
+        # robosuite's hard reset rebuilds the model and LIBERO re-samples the fixtures' placement
+        # (model body_pos/quat: the microwave moved up to 1.8 cm between resets of the same init
+        # state), which the init state does not cover; the placement even depends on the previous
+        # episode's state, so re-seeding alone does not fix it (measured). Every episode gets the
+        # fixture placement of this env's first reset after seeding (openpi's first episode), so
+        # an episode depends on its seed only, not on the episodes run before it.
+        self._env.seed(OPENPI_ENV_SEED)
         self._env.reset()
+        m = self._env.env.sim.model._model
+        if self._fixture_pose is None:
+            self._fixture_pose = (m.body_pos.copy(), m.body_quat.copy())
+        else:
+            m.body_pos[:], m.body_quat[:] = self._fixture_pose
         self._env.set_init_state(self.init_states[self.init_state_index])
         self._bind()
         for _ in range(SETTLE_STEPS):  # LIBERO's settle steps, OSC in both stages (openpi)
