@@ -60,6 +60,9 @@ class PoseScriptedPolicy(ScriptedPolicy):
     # follows fully is commanded up to 1 / 0.3 of the remaining error per chunk and is corrected
     # at the next chunk.
     tracking_gain: float = 0.3
+    # The same for the rotation rows (None: ``tracking_gain``). pd_ee_delta_pose makes ~45 % of a
+    # turn per env step; predicting 30 % overshot a large turn by ~1.5 deg as it converged.
+    rot_tracking_gain: float | None = None
 
     def infer(self, obs) -> ActionChunk:
         waypoints = self.plan(obs)
@@ -67,6 +70,7 @@ class PoseScriptedPolicy(ScriptedPolicy):
         self.advance_stage(waypoints, p)
         rows = []
         stage, pred, pred_rot = self.stage, p.copy(), obs.ee_rot_base.copy()
+        rot_gain = self.tracking_gain if self.rot_tracking_gain is None else self.rot_tracking_gain
         for _ in range(self.horizon):
             if stage >= len(waypoints):
                 grip = waypoints[-1].gripper if waypoints else -1.0
@@ -81,7 +85,7 @@ class PoseScriptedPolicy(ScriptedPolicy):
                 err = orientation_error(target_rot, pred_rot)
                 ang = float(np.linalg.norm(err))
                 rot_row = err * (self.max_rot_step_rad / ang) if ang > self.max_rot_step_rad else err
-                pred_rot = rotvec_to_mat(self.tracking_gain * rot_row) @ pred_rot
+                pred_rot = rotvec_to_mat(rot_gain * rot_row) @ pred_rot
             if np.linalg.norm(pred - (wp.pos + self.bias_m)) <= wp.tol_m * 0.5 and wp.surface_normal is None:
                 stage += 1
             rows.append(
