@@ -73,7 +73,8 @@ class Waypoint:
     ``pos`` is where the stand-in believes it should go (progress is judged against it);
     ``surface_normal`` (unit, pointing into the surface) marks a contact waypoint: ``pos`` is on the
     surface and, once there, each row presses ``press_m`` (plus the depth misjudgment) into it.
-    ``step_m`` is the largest move per env step.
+    ``step_m`` is the largest move per env step. ``tol_m`` <= 0 makes a hold: the stand-in stays
+    at ``pos`` for ``max_steps`` env steps (a gripper closing or opening).
     """
 
     pos: np.ndarray
@@ -84,6 +85,14 @@ class Waypoint:
     press_m: float = 0.0
     name: str = ""
     max_steps: int = 60
+
+    def passed_by(self, pred: np.ndarray, bias_m: np.ndarray) -> bool:
+        """Within a chunk: the predicted position ``pred`` completes this free waypoint (half its
+        tolerance). Holds (``tol_m`` <= 0) and contact waypoints are never passed this way: a hold
+        whose position the prediction already sits on would otherwise last one row."""
+        if self.tol_m <= 0 or self.surface_normal is not None:
+            return False
+        return bool(np.linalg.norm(pred - (self.pos + bias_m)) <= self.tol_m * 0.5)
 
 
 @dataclass
@@ -162,7 +171,7 @@ class ScriptedPolicy:
                 continue
             wp = waypoints[stage]
             delta, pred = self.row(wp, pred)
-            if np.linalg.norm(pred - (wp.pos + self.bias_m)) <= wp.tol_m * 0.5 and wp.surface_normal is None:
+            if wp.passed_by(pred, self.bias_m):
                 stage += 1
             rot = np.clip(rot_err / ROTATION_SCALE_RAD, -0.2, 0.2)
             rows.append(np.concatenate([delta / POSITION_SCALE_M, rot, [wp.gripper]]))

@@ -17,6 +17,10 @@ import numpy as np
 from compliantvla.policies.scripted.base import ScriptedPolicy, Waypoint
 
 OPEN, CLOSE = -1.0, 1.0
+UP = np.array([0.0, 0.0, 1.0])
+# tol_m of a hold (gripper closing or opening in place): never "reached", it ends by its
+# max_steps (Waypoint: tol_m <= 0)
+HOLD_TOL_M = -1.0
 
 
 def rot_from_axes(x_axis: np.ndarray, y_axis: np.ndarray, z_axis: np.ndarray) -> np.ndarray:
@@ -144,7 +148,7 @@ def pull_drawer_waypoints(
         ),
         Waypoint(pos=pre, step_m=0.008 * speed, tol_m=0.008, gripper=OPEN, name="pre", max_steps=30),
         Waypoint(pos=grasp, step_m=0.006, tol_m=0.005, gripper=OPEN, name="in", max_steps=40),
-        Waypoint(pos=grasp, step_m=0.004, tol_m=0.0, gripper=CLOSE, name="close", max_steps=10),
+        Waypoint(pos=grasp, step_m=0.004, tol_m=HOLD_TOL_M, gripper=CLOSE, name="close", max_steps=10),
         Waypoint(
             pos=end,
             step_m=0.008 * speed,
@@ -156,7 +160,7 @@ def pull_drawer_waypoints(
     ]
     if release:
         wps += [
-            Waypoint(pos=end, step_m=0.004, tol_m=0.0, gripper=OPEN, name="let go", max_steps=10),
+            Waypoint(pos=end, step_m=0.004, tol_m=HOLD_TOL_M, gripper=OPEN, name="let go", max_steps=10),
             Waypoint(
                 pos=end + 0.08 * pull_axis,
                 step_m=0.01,
@@ -174,51 +178,4 @@ def pull_drawer_waypoints(
                 max_steps=20,
             ),
         ]
-    return wps
-
-
-def pick_place_waypoints(
-    grasp: np.ndarray,
-    place: np.ndarray,
-    carry_z_m: float,
-    retreat: bool = True,
-    free_step_m: float = 0.012,
-    descend_step_m: float = 0.006,
-) -> list[Waypoint]:
-    """Top-down pick at ``grasp`` and release at ``place`` (TCP positions), carried at ``carry_z_m``.
-
-    ``free_step_m``: believed motion per env step in free space; ``descend_step_m``: onto the object.
-    """
-    up = np.array([0.0, 0.0, 1.0])
-    wps = [
-        Waypoint(
-            pos=grasp + 0.08 * up, step_m=free_step_m, tol_m=0.01, gripper=OPEN, name="above", max_steps=60
-        ),
-        Waypoint(pos=grasp, step_m=descend_step_m, tol_m=0.005, gripper=OPEN, name="descend", max_steps=25),
-        Waypoint(pos=grasp, step_m=0.004, tol_m=0.0, gripper=CLOSE, name="close", max_steps=10),
-        Waypoint(
-            pos=np.array([*grasp[:2], carry_z_m]),
-            step_m=0.01,
-            tol_m=0.015,
-            gripper=CLOSE,
-            name="lift",
-            max_steps=40,
-        ),
-        Waypoint(
-            pos=np.array([*place[:2], carry_z_m]),
-            step_m=free_step_m,
-            tol_m=0.015,
-            gripper=CLOSE,
-            name="carry",
-            max_steps=60,
-        ),
-        Waypoint(pos=place, step_m=0.008, tol_m=0.008, gripper=CLOSE, name="lower", max_steps=40),
-        Waypoint(pos=place, step_m=0.004, tol_m=0.0, gripper=OPEN, name="release", max_steps=10),
-    ]
-    if retreat:
-        wps.append(
-            Waypoint(
-                pos=place + 0.1 * up, step_m=0.012, tol_m=0.01, gripper=OPEN, name="retreat", max_steps=40
-            )
-        )
     return wps

@@ -47,7 +47,9 @@ from compliantvla.controller import orientation_error
 from compliantvla.policies.scripted.base import Waypoint
 from compliantvla.policies.scripted.libero.common import (
     CLOSE,
+    HOLD_TOL_M,
     OPEN,
+    UP,
     LiberoScriptedPolicy,
     env_of,
     top_down,
@@ -60,9 +62,6 @@ TCP_SITE = "gripper0_grip_site"
 GRIPPER_PREFIX = "gripper0_"
 ROBOT_PREFIX = "robot0_"
 BOWL_BOTTOM_BELOW_ORIGIN_M = 0.0016
-UP = np.array([0.0, 0.0, 1.0])
-# tol_m of a waypoint that is never "reached" (it ends by its max_steps)
-HOLD = -1.0
 
 
 def _geom_corners_world(m, d, g: int) -> np.ndarray:
@@ -353,7 +352,7 @@ class BowlDrawerToPlatePolicy(LiberoScriptedPolicy):
 
         def gate(ok: bool) -> float:
             # a never-reached hold until ``ok`` (judged on the observation), passed at once after
-            return 1.0 if ok else HOLD
+            return 1.0 if ok else HOLD_TOL_M
 
         aligned = np.linalg.norm(orientation_error(self.home_rot, obs.ee_rot_base)) < self.align_tol_rad
         fs = self.free_step_m
@@ -375,7 +374,7 @@ class BowlDrawerToPlatePolicy(LiberoScriptedPolicy):
                 name="descend",
                 max_steps=30,
             ),
-            Waypoint(pos=g, step_m=0.004, tol_m=HOLD, gripper=CLOSE, name="close", max_steps=10),
+            Waypoint(pos=g, step_m=0.004, tol_m=HOLD_TOL_M, gripper=CLOSE, name="close", max_steps=10),
             # the carry starts only with the bowl's bottom above the drawer walls
             Waypoint(
                 pos=lift_end,
@@ -403,7 +402,7 @@ class BowlDrawerToPlatePolicy(LiberoScriptedPolicy):
                 name="lower",
                 max_steps=30,
             ),
-            Waypoint(pos=place, step_m=0.004, tol_m=HOLD, gripper=OPEN, name="release", max_steps=10),
+            Waypoint(pos=place, step_m=0.004, tol_m=HOLD_TOL_M, gripper=OPEN, name="release", max_steps=10),
             Waypoint(
                 pos=place + 0.1 * UP, step_m=0.012, tol_m=0.01, gripper=OPEN, name="retreat", max_steps=40
             ),

@@ -34,7 +34,7 @@ Measured pitfalls:
 - the bowl slips and tilts in the one-rim grasp (more under the adaptor): carry and place use the
   bowl's offset from the TCP as it hangs, and the carry waits until the bowl is above the walls;
 - a waypoint with ``tol_m`` = 0 can be skipped within a chunk (the prediction lands exactly on
-  it), so holds use ``HOLD``; an unreached stand-off holds the hand short of it (the in-chunk
+  it), so holds use ``HOLD_TOL_M``; an unreached stand-off holds the hand short of it (the in-chunk
   prediction moves on at half its tolerance), so stand-offs count as reached within 2.5 cm.
 """
 
@@ -48,7 +48,9 @@ from compliantvla.controller import orientation_error
 from compliantvla.policies.scripted.base import Waypoint
 from compliantvla.policies.scripted.libero.common import (
     CLOSE,
+    HOLD_TOL_M,
     OPEN,
+    UP,
     LiberoScriptedPolicy,
     drawer_open_axis,
     env_of,
@@ -64,10 +66,6 @@ FRONT_PANEL_GEOM = "wooden_cabinet_1_g11"  # the drawer's front panel (outer fac
 BOWL = "akita_black_bowl_1"
 BOWL_BOTTOM_BELOW_ORIGIN_M = 0.0016
 BOWL_RIM_RADIUS_M = 0.0535
-UP = np.array([0.0, 0.0, 1.0])
-# tol_m of a waypoint that is never "reached" (it ends by its max_steps): with tol 0 the in-chunk
-# prediction, which lands exactly on the target, can skip a gripper hold within the chunk
-HOLD = -1.0
 N_BAR_WAYPOINTS = 5  # pre, in, close, pull, let go: the hand pitched for the bar
 HELD = 9  # index of the "slide" waypoint, the first with the bowl in the hand
 
@@ -143,7 +141,7 @@ class OpenTopDrawerPutBowlPolicy(LiberoScriptedPolicy):
         pitch = self.bar_pitch_rad if self.stage < N_BAR_WAYPOINTS else self.rim_pitch_rad
         self.home_rot = pitched(axis, pitch)
         approach = self.home_rot[:, 2]
-        # the approach waypoints are not "reached" (tol HOLD) until the hand has turned this far:
+        # the approach waypoints are not "reached" (tol HOLD_TOL_M) until the hand has turned this far:
         # the stand-offs while the last of the turn goes on; the bar / the rim itself
         rot_err = float(np.linalg.norm(orientation_error(self.home_rot, obs.ee_rot_base)))
         turned, aligned = rot_err < self.turned_tol_rad, rot_err < self.align_tol_rad
@@ -171,7 +169,7 @@ class OpenTopDrawerPutBowlPolicy(LiberoScriptedPolicy):
         spot = region[:2] + (along - float(region @ axis)) * axis[:2]
         box_top = float(region[2] + half[2])
         carry_z = box_top + self.carry_clearance_m + BOWL_BOTTOM_BELOW_ORIGIN_M + float(held[2])
-        # the carry starts only once the bowl's bottom is above the walls (tol HOLD until then)
+        # the carry starts only once the bowl's bottom is above the walls (tol HOLD_TOL_M until then)
         lifted = bowl[2] - BOWL_BOTTOM_BELOW_ORIGIN_M > box_top + 0.01
         # the bowl's origin just inside the box: the rim stays above both panels
         place = np.array([*(spot + held[:2]), box_top - self.origin_below_box_top_m + float(held[2])])
@@ -196,24 +194,34 @@ class OpenTopDrawerPutBowlPolicy(LiberoScriptedPolicy):
             Waypoint(
                 pos=h0 + self.standoff_m * axis,
                 step_m=0.016,
-                tol_m=self.via_tol_m if turned else HOLD,
+                tol_m=self.via_tol_m if turned else HOLD_TOL_M,
                 gripper=OPEN,
                 name="pre",
                 max_steps=70,
             ),
             Waypoint(
-                pos=bar, step_m=0.008, tol_m=0.008 if aligned else HOLD, gripper=OPEN, name="in", max_steps=25
+                pos=bar,
+                step_m=0.008,
+                tol_m=0.008 if aligned else HOLD_TOL_M,
+                gripper=OPEN,
+                name="in",
+                max_steps=25,
             ),
             Waypoint(
-                pos=bar, step_m=0.004, tol_m=HOLD, gripper=CLOSE, name="close", max_steps=self.close_steps
+                pos=bar,
+                step_m=0.004,
+                tol_m=HOLD_TOL_M,
+                gripper=CLOSE,
+                name="close",
+                max_steps=self.close_steps,
             ),
             Waypoint(pos=pull_end, step_m=0.012, tol_m=0.01, gripper=CLOSE, name="pull", max_steps=40),
-            Waypoint(pos=pull_end, step_m=0.004, tol_m=HOLD, gripper=OPEN, name="let go", max_steps=5),
+            Waypoint(pos=pull_end, step_m=0.004, tol_m=HOLD_TOL_M, gripper=OPEN, name="let go", max_steps=5),
             Waypoint(pos=back, step_m=0.012, tol_m=0.015, gripper=OPEN, name="back off", max_steps=15),
             Waypoint(
                 pos=grasp - self.rim_standoff_m * approach,
                 step_m=0.016,
-                tol_m=self.via_tol_m if turned else HOLD,
+                tol_m=self.via_tol_m if turned else HOLD_TOL_M,
                 gripper=OPEN,
                 name="above bowl",
                 max_steps=70,
@@ -221,13 +229,18 @@ class OpenTopDrawerPutBowlPolicy(LiberoScriptedPolicy):
             Waypoint(
                 pos=grasp,
                 step_m=0.008,
-                tol_m=0.005 if aligned else HOLD,
+                tol_m=0.005 if aligned else HOLD_TOL_M,
                 gripper=OPEN,
                 name="descend",
                 max_steps=25,
             ),
             Waypoint(
-                pos=grasp, step_m=0.004, tol_m=HOLD, gripper=CLOSE, name="grip", max_steps=self.close_steps
+                pos=grasp,
+                step_m=0.004,
+                tol_m=HOLD_TOL_M,
+                gripper=CLOSE,
+                name="grip",
+                max_steps=self.close_steps,
             ),
             Waypoint(
                 pos=grasp + self._slide_m * axis + 0.01 * UP,
@@ -240,7 +253,7 @@ class OpenTopDrawerPutBowlPolicy(LiberoScriptedPolicy):
             Waypoint(
                 pos=np.array([*(grasp + self._slide_m * axis)[:2], carry_z]),
                 step_m=0.017,
-                tol_m=0.03 if lifted else HOLD,
+                tol_m=0.03 if lifted else HOLD_TOL_M,
                 gripper=CLOSE,
                 name="lift",
                 max_steps=60,
@@ -254,7 +267,7 @@ class OpenTopDrawerPutBowlPolicy(LiberoScriptedPolicy):
                 max_steps=40,
             ),
             Waypoint(pos=place, step_m=0.006, tol_m=0.006, gripper=CLOSE, name="lower", max_steps=30),
-            Waypoint(pos=place, step_m=0.004, tol_m=HOLD, gripper=OPEN, name="release", max_steps=10),
+            Waypoint(pos=place, step_m=0.004, tol_m=HOLD_TOL_M, gripper=OPEN, name="release", max_steps=10),
             Waypoint(
                 pos=place + 0.1 * UP, step_m=0.012, tol_m=0.01, gripper=OPEN, name="retreat", max_steps=40
             ),

@@ -27,7 +27,7 @@ worked out (``plate_1_main``, mu 0.95 on the table):
   face is turned (yaw) to point along the one straight push from the plate's start to the goal;
   the plate still drifts ~2 cm toward +x along the fingers, allowed for in ``aim_offset_m``;
 - the in-chunk prediction moves on from a "down" waypoint as soon as it believes it is there,
-  leaving the TCP ~1 cm high: downs are held (``HOLD``) until the TCP is at their height.
+  leaving the TCP ~1 cm high: downs are held (``HOLD_TOL_M``) until the TCP is at their height.
 
 So: turn while travelling to the cheese's +x face, push the cheese to ``cheese_clear_x_m``, lift,
 pass over the plate and go behind its edge low, lower, and push the plate, its top edge against
@@ -43,16 +43,20 @@ import numpy as np
 
 from compliantvla.controller import orientation_error
 from compliantvla.policies.scripted.base import Waypoint
-from compliantvla.policies.scripted.libero.common import CLOSE, LiberoScriptedPolicy, env_of, top_down
+from compliantvla.policies.scripted.libero.common import (
+    CLOSE,
+    HOLD_TOL_M,
+    UP,
+    LiberoScriptedPolicy,
+    env_of,
+    top_down,
+)
 
 PLATE = "plate_1_main"
 CHEESE = "cream_cheese_1_main"
 GOAL_SITE = "main_table_stove_front_region"
 PLATE_RADIUS_M = 0.073  # the rim's top edge, where the fingers push
 PLATE_ORIGIN_ABOVE_TABLE_M = 0.0025  # the plate's origin above the table top (body pos)
-UP = np.array([0.0, 0.0, 1.0])
-# tol_m of a waypoint that is never "reached" (it ends by its max_steps): see t5's HOLD
-HOLD = -1.0
 PUSH = 7  # index of the "push to goal" waypoint
 
 
@@ -155,7 +159,7 @@ class PushPlateToStovePolicy(LiberoScriptedPolicy):
             Waypoint(
                 pos=ch_start + 0.08 * UP,
                 step_m=0.016,
-                tol_m=self.via_tol_m if turned else HOLD,
+                tol_m=self.via_tol_m if turned else HOLD_TOL_M,
                 gripper=CLOSE,
                 name="above cheese",
                 max_steps=80,
@@ -163,7 +167,7 @@ class PushPlateToStovePolicy(LiberoScriptedPolicy):
             Waypoint(
                 pos=ch_start,
                 step_m=0.01,
-                tol_m=0.01 if aligned and low else HOLD,
+                tol_m=0.01 if aligned and low else HOLD_TOL_M,
                 gripper=CLOSE,
                 name="down cheese",
                 max_steps=30,
@@ -194,7 +198,7 @@ class PushPlateToStovePolicy(LiberoScriptedPolicy):
             Waypoint(
                 pos=start,
                 step_m=0.01,
-                tol_m=0.01 if low_plate else HOLD,
+                tol_m=0.01 if low_plate else HOLD_TOL_M,
                 gripper=CLOSE,
                 name="down plate",
                 max_steps=30,

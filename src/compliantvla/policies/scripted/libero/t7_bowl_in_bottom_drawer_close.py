@@ -36,6 +36,7 @@ from compliantvla.controller import orientation_error
 from compliantvla.policies.scripted.base import Waypoint
 from compliantvla.policies.scripted.libero.common import (
     CLOSE,
+    HOLD_TOL_M,
     OPEN,
     LiberoScriptedPolicy,
     drawer_open_axis,
@@ -56,12 +57,6 @@ UPPER_HANDLE_GEOM = "white_cabinet_1_g29"  # the middle drawer's handle bar, abo
 CABINET_FRONT_GEOM = "white_cabinet_1_g22"  # the middle drawer's front panel (the cabinet's face)
 TABLE_TOP_Z_M = -0.012
 TIP_BEYOND_TCP_M = 0.009  # the closed fingertips reach this far past the TCP
-# A hold (gripper closing / opening in place) must never count as reached: ``ScriptedPolicy.infer``
-# advances within a chunk once the prediction is within ``tol_m / 2`` of the target, which the
-# tolerance 0 of ``pick_place_waypoints``' holds passes as soon as the prediction sits on it. The
-# hold then lasted one row and the lift rows ran while the fingers were still closing (the first
-# attempt never lifted the bowl). A negative tolerance holds for the waypoint's ``max_steps``.
-HOLD_TOL_M = -1.0
 ALIGN_FIRST = ("above", "turn")
 
 

@@ -40,13 +40,13 @@ from compliantvla.controller import orientation_error
 from compliantvla.policies.scripted.base import Waypoint
 from compliantvla.policies.scripted.libero.common import (
     CLOSE,
+    HOLD_TOL_M,
     OPEN,
     TOP_DOWN,
     LiberoScriptedPolicy,
     env_of,
 )
 from compliantvla.policies.scripted.libero.t7_bowl_in_bottom_drawer_close import (
-    HOLD_TOL_M,
     extent_along,
     pitched,
 )

@@ -86,7 +86,7 @@ class PoseScriptedPolicy(ScriptedPolicy):
                 ang = float(np.linalg.norm(err))
                 rot_row = err * (self.max_rot_step_rad / ang) if ang > self.max_rot_step_rad else err
                 pred_rot = rotvec_to_mat(rot_gain * rot_row) @ pred_rot
-            if np.linalg.norm(pred - (wp.pos + self.bias_m)) <= wp.tol_m * 0.5 and wp.surface_normal is None:
+            if wp.passed_by(pred, self.bias_m):
                 stage += 1
             rows.append(
                 np.concatenate([delta / POSITION_SCALE_M, rot_row / ROTATION_SCALE_RAD, [wp.gripper]])
