@@ -276,3 +276,23 @@ def test_openpi_observation_parity_with_openpis_own_libero_example(tmp_path) -> 
             assert o[key].dtype == r[key].dtype and o[key].shape == r[key].shape, (i, key)
             np.testing.assert_array_equal(o[key], r[key], err_msg=f"observation {i}, {key}")
     assert ref[0]["observation/image"].shape == (224, 224, 3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task_id", ["T3", "T5", "T6", "T7", "T8"])
+def test_stand_in_clean_baseline_success_rate(task_id) -> None:
+    """The issue's bar: each clean stand-in solves >= 80 % of init states 0-9 in one stage (here
+    baseline, LIBERO's own OSC; measured 10, 10, 8, 10, 10 of 10). T4: both stages, above."""
+    pytest.importorskip("libero.libero")
+    from compliantvla.envs.libero import LiberoEnv
+    from compliantvla.evaluation.protocol import run_episode
+    from compliantvla.policies.scripted.registry import stand_in
+
+    env = LiberoEnv(task_id, render=False)
+    try:
+        outcomes = [
+            run_episode(env, stand_in(task_id, 0.0), "baseline", s, None)[0]["outcome"] for s in range(10)
+        ]
+    finally:
+        env.close()
+    assert outcomes.count("success") >= 8, outcomes

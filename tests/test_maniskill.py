@@ -191,3 +191,14 @@ def test_rendered_observation_feeds_the_rdt_request():
         assert req["observation/exterior_image"].shape == obs.images["overview"].shape
     finally:
         env.close()
+
+
+@pytest.mark.slow
+def test_t1_stand_in_clean_baseline_success_rate(t1):
+    """The issue's bar: the clean T1 stand-in inserts the peg in >= 80 % of seeds 0-9 in one stage
+    (measured 10/10 through pd_ee_delta_pose; the 3 mm-clearance hole leaves no slack)."""
+    wins = 0
+    for seed in range(10):
+        record, _, _ = run_episode(t1, stand_in("T1", 0.0), "baseline", seed, None, ProtocolConfig())
+        wins += record["outcome"] == "success"
+    assert wins >= 8
