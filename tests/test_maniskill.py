@@ -202,3 +202,19 @@ def test_t1_stand_in_clean_baseline_success_rate(t1):
         record, _, _ = run_episode(t1, stand_in("T1", 0.0), "baseline", seed, None, ProtocolConfig())
         wins += record["outcome"] == "success"
     assert wins >= 8
+
+
+@pytest.mark.slow
+def test_adaptor_episode_does_not_depend_on_earlier_episodes(t2):
+    """T2 adaptor seed 3 took 117 steps in a fresh env and timed out after seeds 0-2 before the env
+    rebuilt its scene at every reset."""
+    from compliantvla.coach.factory import build_coach
+
+    def episode(seed: int) -> tuple[str, int]:
+        rec, _, _ = run_episode(t2, stand_in("T2", 0.0), "adaptor", seed, build_coach("offline", "T2", seed))
+        return rec["outcome"], rec["steps"]
+
+    first = episode(3)
+    for seed in range(3):
+        episode(seed)
+    assert episode(3) == first

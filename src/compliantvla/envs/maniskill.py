@@ -238,7 +238,11 @@ class ManiSkillEnv:
 
     def reset(self, seed: int) -> Observation:
         self._set_torque_mode(False)
-        obs, _ = self._gym_env.reset(seed=int(seed))
+        # Rebuild the scene at every reset: without it some state survives reset (PhysX or drive
+        # state after torque mode, not pinned down) and an adaptor episode depended on the ones
+        # run before it (T2 seed 3: 117 steps fresh, timeout after seeds 0-2; identical with
+        # reconfigure, at the same cost per episode, measured).
+        obs, _ = self._gym_env.reset(seed=int(seed), options={"reconfigure": True})
         self._last_obs = obs
         u = self.u
         robot = u.agent.robot
