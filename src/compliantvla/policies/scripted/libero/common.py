@@ -10,7 +10,7 @@ waypoint carries a step budget (``max_steps``) after which the script moves on.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -179,3 +179,38 @@ def pull_drawer_waypoints(
             ),
         ]
     return wps
+
+
+def hold_while_turning(wp: Waypoint, turning: bool, names: tuple[str, ...]) -> Waypoint:
+    """An approach waypoint named in ``names`` is not reached while the hand is still turning.
+
+    The stand-in's orientation target moves in steps of at most 0.1 rad per row and OSC covers
+    part of it; where the approach is short (T7: bowl close to the start pose) the fingers were
+    still 17 degrees off when they closed and the bowl slipped out. Holding the waypoint until the
+    hand has turned costs a few steps only where it is needed.
+    """
+    if turning and wp.name in names:
+        return replace(wp, tol_m=HOLD_TOL_M)
+    return wp
+
+
+def pitched(approach: np.ndarray, pitch_down_rad: float, roll_rad: float) -> np.ndarray:
+    """``facing(approach, roll_rad)`` tilted so the approach points ``pitch_down_rad`` below horizontal."""
+    r = facing(approach, roll_rad)
+    side = np.cross(np.array([0.0, 0.0, -1.0]), r[:, 2])
+    side /= np.linalg.norm(side)
+    # Rodrigues rotation about the horizontal ``side`` axis; its sign takes the approach downward
+    k = np.array([[0.0, -side[2], side[1]], [side[2], 0.0, -side[0]], [-side[1], side[0], 0.0]])
+    for angle in (pitch_down_rad, -pitch_down_rad):
+        rot = np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+        if (rot @ r)[2, 2] <= 0.0:
+            return rot @ r
+    return r
+
+
+def extent_along(env, geom: str, axis: np.ndarray) -> float:
+    """Half-extent of a box geom along a base-frame unit ``axis`` [m]."""
+    m, d = env.model, env.data
+    g = m.geom(geom).id
+    rot = env.world_R_base.T @ d.geom_xmat[g].reshape(3, 3)
+    return float(np.abs(axis @ rot) @ m.geom_size[g])

@@ -6,7 +6,7 @@ region (which slides with it) and ``Close``: for ``WhiteCabinet`` that is qpos >
 the push has to go to the stop (the front panel meets the cabinet's shelf at about +0.002).
 
 1. Pick: top-down rim grasp of ``akita_black_bowl_1`` on its -x side, fingers along x. The hand
-   must have finished turning before it descends (``aligned``): with the bowl close to the start
+   must have finished turning before it descends (``hold_while_turning``): with the bowl close to the start
    pose the fingers were still 17 degrees off when they closed and the bowl slipped out. Holds use
    ``HOLD_TOL_M`` (see there; the first attempt's holds lasted one row).
 2. Place: the open part of the drawer lies under the middle and top drawers' handle bars, which
@@ -28,7 +28,7 @@ Measured clean (severity 0), seeds 0-9: 10/10 in both stages, median env-rate pe
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -41,7 +41,9 @@ from compliantvla.policies.scripted.libero.common import (
     LiberoScriptedPolicy,
     drawer_open_axis,
     env_of,
-    facing,
+    extent_along,
+    hold_while_turning,
+    pitched,
     rim_grasp_point,
     top_down,
 )
@@ -57,42 +59,7 @@ UPPER_HANDLE_GEOM = "white_cabinet_1_g29"  # the middle drawer's handle bar, abo
 CABINET_FRONT_GEOM = "white_cabinet_1_g22"  # the middle drawer's front panel (the cabinet's face)
 TABLE_TOP_Z_M = -0.012
 TIP_BEYOND_TCP_M = 0.009  # the closed fingertips reach this far past the TCP
-ALIGN_FIRST = ("above", "turn")
-
-
-def aligned(wp: Waypoint, turning: bool) -> Waypoint:
-    """An approach waypoint (``ALIGN_FIRST``) is not reached while the hand is still turning.
-
-    The stand-in's orientation target moves in steps of at most 0.1 rad per row and OSC covers
-    part of it; where the approach is short (bowl close to the start pose) the fingers were still
-    17 degrees off when they closed and the bowl slipped out. Holding the waypoint until the hand
-    has turned costs a few steps only where it is needed.
-    """
-    if turning and wp.name in ALIGN_FIRST:
-        return replace(wp, tol_m=HOLD_TOL_M)
-    return wp
-
-
-def pitched(approach: np.ndarray, pitch_down_rad: float, roll_rad: float) -> np.ndarray:
-    """``facing(approach, roll_rad)`` tilted so the approach points ``pitch_down_rad`` below horizontal."""
-    r = facing(approach, roll_rad)
-    side = np.cross(np.array([0.0, 0.0, -1.0]), r[:, 2])
-    side /= np.linalg.norm(side)
-    # Rodrigues rotation about the horizontal ``side`` axis; its sign takes the approach downward
-    k = np.array([[0.0, -side[2], side[1]], [side[2], 0.0, -side[0]], [-side[1], side[0], 0.0]])
-    for angle in (pitch_down_rad, -pitch_down_rad):
-        rot = np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
-        if (rot @ r)[2, 2] <= 0.0:
-            return rot @ r
-    return r
-
-
-def extent_along(env, geom: str, axis: np.ndarray) -> float:
-    """Half-extent of a box geom along a base-frame unit ``axis`` [m]."""
-    m, d = env.model, env.data
-    g = m.geom(geom).id
-    rot = env.world_R_base.T @ d.geom_xmat[g].reshape(3, 3)
-    return float(np.abs(axis @ rot) @ m.geom_size[g])
+ALIGN_FIRST = ("above", "turn")  # approach waypoints held until the hand has turned
 
 
 @dataclass
@@ -198,8 +165,8 @@ class BowlInBottomDrawerClosePolicy(LiberoScriptedPolicy):
         near = end + (self.push_press_m + self.push_slow_m) * u
         touch = face + (TIP_BEYOND_TCP_M - 0.003) * u  # fingertips 3 mm into the bar: contact at 8 mm/step
         return [
-            *(aligned(wp, turning) for wp in self._pick),
-            aligned(
+            *(hold_while_turning(wp, turning, ALIGN_FIRST) for wp in self._pick),
+            hold_while_turning(
                 Waypoint(
                     pos=pre + np.array([0.0, 0.0, 0.08]),
                     step_m=0.008,
@@ -209,6 +176,7 @@ class BowlInBottomDrawerClosePolicy(LiberoScriptedPolicy):
                     max_steps=60,
                 ),
                 turning,
+                ALIGN_FIRST,
             ),
             Waypoint(pos=pre, step_m=0.008, tol_m=0.008, gripper=CLOSE, name="down", max_steps=30),
             Waypoint(pos=touch, step_m=0.008, tol_m=0.006, gripper=CLOSE, name="to handle", max_steps=20),

@@ -32,7 +32,7 @@ the time limit (3/10 timeouts, the rest succeeding after 470-517 of 520 steps).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -45,9 +45,8 @@ from compliantvla.policies.scripted.libero.common import (
     TOP_DOWN,
     LiberoScriptedPolicy,
     env_of,
-)
-from compliantvla.policies.scripted.libero.t7_bowl_in_bottom_drawer_close import (
     extent_along,
+    hold_while_turning,
     pitched,
 )
 
@@ -204,4 +203,4 @@ class MugInMicrowavePolicy(LiberoScriptedPolicy):
             Waypoint(pos=shut, step_m=0.003, tol_m=0.004, gripper=CLOSE, name="shut", max_steps=40),
             Waypoint(pos=end, step_m=0.004, tol_m=HOLD_TOL_M, gripper=CLOSE, name="hold", max_steps=30),
         ]
-        return [replace(w, tol_m=HOLD_TOL_M) if turning and w.name in ALIGN_FIRST else w for w in wps]
+        return [hold_while_turning(w, turning, ALIGN_FIRST) for w in wps]
