@@ -93,15 +93,16 @@ class RuleCoach:
         fn = float(np.linalg.norm(f))
         motion = np.asarray(inp.commanded_motion_m, dtype=float)
         speed = float(np.linalg.norm(motion)) / self.env_step_s
-        if inp.gripper_closed and fn < self.payload_max_n and f[2] < -0.8 * fn:
-            # A held object's weight pulls the wrist straight down: that is a payload, not contact.
+        # A held object's weight pulls the wrist straight down: that is a payload, not contact.
+        payload = inp.gripper_closed and fn < self.payload_max_n and f[2] < -0.8 * fn
+        if payload:
             fn = 0.0
         v = np.nan_to_num(np.asarray(inp.ee_velocity_m_per_s, dtype=float), nan=0.0)
         # Blocked motion is a lasting state: judged on the wrench now, not on the peak since the last
         # query (accelerating the hand's own inertia peaks at ~1 N; the sensor compensates only its
         # weight). Measured on LIBERO: peaks called free-space reaching "blocked" and softened it.
         f_now = np.nan_to_num(np.asarray(inp.wrench_base_n[:3], dtype=float), nan=0.0)
-        fn_now = 0.0 if fn == 0.0 else float(np.linalg.norm(f_now))
+        fn_now = 0.0 if payload else float(np.linalg.norm(f_now))
         blocked = speed > 0.02 and float(np.linalg.norm(v)) < 0.2 * speed and fn_now > self.touch_n
         if blocked and fn < self.contact_n:
             self._last_contact_time_s = inp.time_s
