@@ -111,7 +111,9 @@ def test_adaptor_gain_pipeline(env):
     assert ad.clamp_events == 1 and ad._k_coach[0] == 3000.0
     k_before = ad._k_filter.value.copy()
     ad.tick(s)
-    assert np.allclose(ad._k_filter.value, k_before + 0.005 * (ad._k_coach - k_before))
+    # increases go through the 0.2 s filter, decreases (y, z: 500 below 1020) take effect at once
+    assert ad._k_filter.value[0] == pytest.approx(k_before[0] + 0.005 * (3000.0 - k_before[0]))
+    assert np.allclose(ad._k_filter.value[1:], 500.0)
     s.wrench_base_n[:3] = [0.0, 0.0, 30.0]  # at the limit on z: alpha_z drops to 0.2 at once
     tau = ad.tick(s)
     assert ad.alpha[2] == pytest.approx(0.2) and ad.alpha[0] == 1.0

@@ -95,7 +95,10 @@ def step_timer(monkeypatch: pytest.MonkeyPatch, render_counter: list) -> list[fl
 def _expected_filtered_k(
     time_s: np.ndarray, advice_log: list[dict], k0: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """K_filt at the end of every env step, from the delivered advice; and the coach K per step."""
+    """K_filt at the end of every env step, from the delivered advice; and the coach K per step.
+
+    Increases follow the 0.2 s filter; decreases take effect at once (AdaptorConfig.fast_gain_decrease).
+    """
     received = np.array([e["received_s"] for e in advice_log])
     k_filt = k0.copy()
     out = np.zeros((len(time_s), 3))
@@ -109,6 +112,7 @@ def _expected_filtered_k(
         k_coach_per_step[i] = k_coach
         for _ in range(TICKS_PER_STEP):
             k_filt = k_filt + FRANKA_GAIN_FILTER_PER_TICK * (k_coach - k_filt)
+            k_filt = np.where(k_coach < k_filt, k_coach, k_filt)
         out[i] = k_filt
     return out, k_coach_per_step
 

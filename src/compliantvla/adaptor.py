@@ -16,7 +16,16 @@ Gain pipeline per tick (SPEC.md section 2)::
     alpha    = alpha_force(F)                          (drops at once, recovers with ~50 ms)
     K_final  = tank_guard(K_filt * alpha)              (held where the tank cannot pay)
     D_final  = 2 zeta sqrt(K_final M_eff),  M_eff = diag(Lambda)[:3], zeta = 0.7
-    K_o      = 0.15 K_final,  D_o = 2 * 0.707 sqrt(K_o)
+    K_o      = 0.15 K_final,  D_o = 2 * 0.707 sqrt(K_o I_o),  I_o = diag(Lambda)[3:], D_o dt / I_o <= 0.5
+
+Gain decreases pass the filter at once (``fast_gain_decrease``; the safe direction), increases go
+through the filter and the tank. With ``reference_mass_kg`` (the task's, e.g. LIBERO), K_final is
+scaled by M_eff / m_ref per axis so free motion keeps the baseline controller's bandwidth.
+
+The Cartesian target is ``motion.EquilibriumTarget``: the rows' deltas integrated with a bounded
+lead, ramped within the env step with feed-forward velocity, the lead clipped to a force budget in
+contact and the speed bounded before a first touch (see motion.py). ``MotionConfig(enabled=False)``
+restores the per-step target "measured pose + row".
 """
 
 from __future__ import annotations
@@ -32,9 +41,12 @@ from compliantvla.coach.base import Advice, Coach, CoachInput, ImpedanceRange, P
 from compliantvla.coach.rules import RuleCoach
 from compliantvla.coach.runner import CoachRunner
 from compliantvla.controller import ControllerConfig, Gains, ImpedanceController, RobotState, rotvec_to_mat
+from compliantvla.motion import EquilibriumTarget, MotionConfig
 from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
 
 log = logging.getLogger(__name__)
+
+ORIENTATION_DAMPING_MODES = ("unit", "unit_capped", "lambda")
 
 
 @dataclass(frozen=True)
@@ -52,6 +64,10 @@ class AdaptorConfig:
     fixed_effective_mass_kg: float | None = None  # None: M_eff from Lambda
     limits: imp.GainLimits = field(default_factory=imp.GainLimits)
     energy_tank: bool = True
+    tank_initial_j: float = 0.5
+    tank_max_j: float = 1.0
+    tank_min_j: float = 0.01
+    tank_efficiency: float = 0.9
     physics_period_s: float = 0.001
     coach_period_s: float = 0.5
     coach_timeout_s: float = 5.0
@@ -60,6 +76,40 @@ class AdaptorConfig:
     # (``CoachRunner.lockstep_s``), for runs that reproduce on a loaded machine. 0 on a robot.
     coach_lockstep_s: float = 0.0
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    # off by default: measured, it helps R1/R2 and hurts the closed-loop LIBERO/ManiSkill stand-ins
+    motion: MotionConfig = field(default_factory=lambda: MotionConfig(enabled=False))
+    control_period_s: float = 0.05  # env step period (the ramp spans one step)
+    fast_gain_decrease: bool = True
+    # "unit_capped": SPEC's 2 * 0.707 sqrt(K_o) (unit inertia), capped at max_ratio I_o / dt with
+    # I_o = diag(Lambda)[3:] (discrete-time stability on a light wrist); "unit": uncapped (as landed);
+    # "lambda": 2 * 0.707 sqrt(K_o I_o), capped. Both capped modes measured to destabilise T1
+    # (docs/RESULTS.md): the landed "unit" stays the default.
+    orientation_damping: str = "unit"
+    orientation_damping_max_ratio: float = 0.5  # cap on D_o dt / I_o
+    # None: the task's (TaskSpec.contact_stiffness_n_per_m / reference_mass_kg)
+    contact_stiffness_n_per_m: float | None = None
+    reference_mass_kg: float | None = None
+    max_stiffness_scale: float = 5.0
+    # The bandwidth scale is for free motion: in contact the force is K times the error, so there K
+    # stays in the coach's N/m (contact = the low-passed |F| above the motion config's onset, held
+    # for its contact_hold_s).
+    scale_in_contact: bool = False
+
+    def for_task(self, task) -> AdaptorConfig:
+        """This config with the task's rates and motion model filled in where it leaves them open."""
+        cfg = self.for_physics_rate(task.physics_hz)
+        return replace(
+            cfg,
+            control_period_s=1.0 / task.control_hz,
+            contact_stiffness_n_per_m=(
+                task.contact_stiffness_n_per_m
+                if cfg.contact_stiffness_n_per_m is None
+                else cfg.contact_stiffness_n_per_m
+            ),
+            reference_mass_kg=task.reference_mass_kg
+            if cfg.reference_mass_kg is None
+            else cfg.reference_mass_kg,
+        )
 
     def for_physics_rate(self, physics_hz: float) -> AdaptorConfig:
         """This config for a tick of ``1 / physics_hz`` s (LIBERO: 500 Hz), same behaviour in time.
@@ -104,6 +154,11 @@ class Adaptor:
             lockstep_s=cfg.coach_lockstep_s,
         )
         self.controller = ImpedanceController(cfg.controller)
+        self.target = EquilibriumTarget(cfg.motion, cfg.control_period_s, cfg.physics_period_s)
+        self._target_twist = np.zeros(6)
+        self.m_eff = np.ones(6)
+        self.in_contact = False
+        self._last_contact_s = -np.inf
         self._alpha_recover = imp.FirstOrderFilter.coefficient_for(
             cfg.alpha_recovery_time_s, cfg.physics_period_s
         )
@@ -118,7 +173,7 @@ class Adaptor:
         self._k_filter = imp.FirstOrderFilter(self._k_coach, cfg.gain_filter_per_tick)
         self.alpha = np.ones(3)
         self.k_final = self._k_coach.copy()
-        self.tank = imp.EnergyTank()
+        self.tank = self._new_tank()
         self.gains = Gains()
         # Largest low-passed |F| since the last coach input, for the coach's contact evidence. The
         # 20 ms low-pass keeps the hand's own inertial load (the sensor carries the hand: ~0.8 kg
@@ -128,6 +183,10 @@ class Adaptor:
         self._force_lp = np.zeros(3)
         self._force_lp_coef = imp.FirstOrderFilter.coefficient_for(0.02, cfg.physics_period_s)
 
+    def _new_tank(self) -> imp.EnergyTank:
+        c = self.config
+        return imp.EnergyTank(c.tank_initial_j, c.tank_max_j, c.tank_min_j, c.tank_efficiency)
+
     # --- episode and env-step rate ---------------------------------------------------------
 
     def reset(self, state: RobotState, make_input: Callable[[], CoachInput]) -> None:
@@ -135,6 +194,8 @@ class Adaptor:
         self.controller.reset(state)
         self.target_pos_base_m = state.tcp_pos_base_m.copy()
         self.target_rot_base = state.tcp_rot_base.copy()
+        self.target.reset(state.tcp_pos_base_m, state.tcp_rot_base)
+        self._target_twist[:] = 0.0
         self.commanded_motion_m = np.zeros(3)
         self.runner.reset(make_input)  # the coach may prepare for this episode's instruction
         self.clamp_events = 0
@@ -146,18 +207,31 @@ class Adaptor:
         self._k_filter.reset(self._k_coach)
         self.alpha = np.ones(3)
         self.k_final = self._k_coach.copy()
-        self.tank = imp.EnergyTank()
+        self.tank = self._new_tank()
         self._force_peak[:] = 0.0
         self._force_peak_sq = 0.0
         self._force_lp[:] = 0.0
+        self.in_contact = False
+        self._last_contact_s = -np.inf
 
     def set_action(self, state: RobotState, action: np.ndarray) -> None:
         """One action row -> Cartesian target relative to the current TCP pose (robosuite OSC convention)."""
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         self.commanded_motion_m = POSITION_SCALE_M * a[:3]
+        self.gripper = float(a[6])
+        if self.config.motion.enabled:
+            # the coach off the safety path: its silence counts as "may be about to touch"
+            guarded = self.using_fallback or self.advice is None or self.phase is Phase.APPROACHING
+            self.target.set_row(
+                state.tcp_pos_base_m,
+                state.tcp_rot_base,
+                self.commanded_motion_m,
+                ROTATION_SCALE_RAD * a[3:6],
+                guarded,
+            )
+            return
         self.target_pos_base_m = state.tcp_pos_base_m + self.commanded_motion_m
         self.target_rot_base = rotvec_to_mat(ROTATION_SCALE_RAD * a[3:6]) @ state.tcp_rot_base
-        self.gripper = float(a[6])
 
     def _with_force_peak(self, make_input: Callable[[], CoachInput]) -> Callable[[], CoachInput]:
         def build() -> CoachInput:
@@ -214,22 +288,73 @@ class Adaptor:
         )
         # Drop at once (safety), recover smoothly (no chattering between force and stiffness).
         self.alpha = np.minimum(a_raw, self.alpha + self._alpha_recover * (a_raw - self.alpha))
-        k_filt = self._k_filter.step(self._k_coach)
-        k_prop = np.maximum(k_filt * self.alpha, cfg.limits.stiffness_min_n_per_m)
+        if cfg.fast_gain_decrease:
+            k_filt = self._k_filter.step_fast_down(self._k_coach)
+        else:
+            k_filt = self._k_filter.step(self._k_coach)
+        m_eff = self.controller.prepare(state)
+        self.m_eff = m_eff
+        mc = cfg.motion
+        if float(self._force_lp @ self._force_lp) > mc.onset_force_n * mc.onset_force_n:
+            self._last_contact_s = state.time_s
+        self.in_contact = state.time_s - self._last_contact_s <= mc.contact_hold_s
+        ref_mass = None if (self.in_contact and not cfg.scale_in_contact) else cfg.reference_mass_kg
+        k_scaled = imp.stiffness_for_bandwidth(k_filt, m_eff[:3], ref_mass, cfg.max_stiffness_scale)
+        k_prop = np.maximum(k_scaled * self.alpha, cfg.limits.stiffness_min_n_per_m)
         if cfg.energy_tank:
             k_prop = self.tank.guard(self.controller.last_error[:3], self.k_final, k_prop)
         self.k_final = k_prop
-        m_eff = self.controller.prepare(state)
         mass = m_eff[:3] if cfg.fixed_effective_mass_kg is None else cfg.fixed_effective_mass_kg
         g = self.gains
         g.stiffness_n_per_m = k_prop
         g.damping_ns_per_m = imp.critical_damping(k_prop, mass, cfg.zeta)
-        g.rot_stiffness_nm_per_rad = cfg.limits.clamp_rot(
-            imp.orientation_stiffness(k_prop, cfg.orientation_ratio)
+        # the rotational clamp scales with the translational one (bandwidth, not hardware, on a sim
+        # arm whose inertia is scaled)
+        k_o = imp.orientation_stiffness(k_prop, cfg.orientation_ratio)
+        rot_scale = k_scaled / np.maximum(k_filt, 1e-9)
+        g.rot_stiffness_nm_per_rad = np.clip(
+            k_o, cfg.limits.rot_stiffness_min_nm_per_rad, cfg.limits.rot_stiffness_max_nm_per_rad * rot_scale
         )
-        g.rot_damping_nms_per_rad = imp.orientation_damping(g.rot_stiffness_nm_per_rad)
-        tau = self.controller.compute(state, self.target_pos_base_m, self.target_rot_base, g)
+        if cfg.orientation_damping not in ORIENTATION_DAMPING_MODES:
+            raise ValueError(f"orientation_damping must be one of {ORIENTATION_DAMPING_MODES}")
+        if cfg.orientation_damping == "lambda":
+            g.rot_damping_nms_per_rad = imp.orientation_damping_from_inertia(
+                g.rot_stiffness_nm_per_rad,
+                m_eff[3:],
+                cfg.physics_period_s,
+                max_ratio=cfg.orientation_damping_max_ratio,
+            )
+        else:
+            g.rot_damping_nms_per_rad = imp.orientation_damping(g.rot_stiffness_nm_per_rad)
+            if cfg.orientation_damping == "unit_capped":
+                np.minimum(
+                    g.rot_damping_nms_per_rad,
+                    cfg.orientation_damping_max_ratio * np.maximum(m_eff[3:], 1e-6) / cfg.physics_period_s,
+                    out=g.rot_damping_nms_per_rad,
+                )
+        twist = None
+        if cfg.motion.enabled:
+            tgt = self.target
+            tgt.tick(
+                state.time_s,
+                state.tcp_pos_base_m,
+                state.tcp_rot_base,
+                self._force_lp,
+                k_prop,
+                g.damping_ns_per_m,
+                self.controller.last_lambda[:3, :3],
+                cfg.contact_stiffness_n_per_m or 0.0,
+            )
+            self.target_pos_base_m = tgt.pos_m
+            self.target_rot_base = tgt.rot
+            if cfg.motion.feedforward:
+                self._target_twist[:3] = tgt.vel_m_per_s
+                self._target_twist[3:] = tgt.ang_vel_rad_per_s
+                twist = self._target_twist
+        tau = self.controller.compute(state, self.target_pos_base_m, self.target_rot_base, g, twist)
         if cfg.energy_tank:
             v = self.controller.last_twist[:3]
+            if twist is not None:
+                v = v - twist[:3]
             self.tank.refill(float(np.sum(g.damping_ns_per_m * v * v)), cfg.physics_period_s)
         return tau

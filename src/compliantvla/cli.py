@@ -25,6 +25,7 @@ def _tasks(text: str) -> tuple[str, ...]:
 def _protocol(args: argparse.Namespace):
     from compliantvla.adaptor import AdaptorConfig
     from compliantvla.evaluation.protocol import ProtocolConfig
+    from compliantvla.motion import MotionConfig
     from compliantvla.policies.chunking import ChunkingConfig
 
     # validates --replan-steps/--lookahead-steps/--blend-steps here, not in every worker
@@ -45,6 +46,11 @@ def _protocol(args: argparse.Namespace):
             coach_period_s=args.coach_period,
             coach_timeout_s=args.coach_timeout,
             coach_grace_s=args.coach_grace,
+            motion=MotionConfig(
+                enabled=args.motion_target,
+                approach_guard=args.approach_guard,
+                feedforward=args.feedforward,
+            ),
         ),
     )
 
@@ -130,6 +136,22 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="pace env steps at wall-clock time (a VLM coach or remote policy keeps its real latency)",
     )
+    p.add_argument(
+        "--motion-target",
+        action="store_true",
+        help="adaptor: integrate the rows into an equilibrium target with a bounded lead and a 20 N "
+        "contact force budget (motion.py; off by default, see docs/RESULTS.md)",
+    )
+    p.add_argument(
+        "--approach-guard",
+        action="store_true",
+        help="with --motion-target: bound the speed before a first touch (ISO/TS 15066, F = v sqrt(k m))",
+    )
+    p.add_argument(
+        "--feedforward",
+        action="store_true",
+        help="with --motion-target: damp the velocity error against the target's ramp, not the velocity",
+    )
 
 
 def _coach_spec(args: argparse.Namespace):
@@ -160,6 +182,9 @@ def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
         "violation_rule": "3 consecutive samples",
         "violation_rate": args.violation_rate,
         "replan_steps": args.replan_steps,
+        # every adaptor knob with its unit in its name (per-task values such as the contact stiffness
+        # and reference mass are None here: the task's TaskSpec fills them in)
+        "adaptor_config": _protocol(args).adaptor,
         "python": platform.python_version(),
         "created_unix_s": time.time(),
     }

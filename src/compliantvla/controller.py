@@ -193,8 +193,13 @@ class ImpedanceController:
         target_pos_base_m: np.ndarray,
         target_rot_base: np.ndarray,
         gains: Gains,
+        target_twist: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Joint torques (n,) for this tick. ``prepare(state)`` must have run for this state."""
+        """Joint torques (n,) for this tick. ``prepare(state)`` must have run for this state.
+
+        ``target_twist`` (6,) [m/s; rad/s]: the target's own velocity; the damper then acts on the
+        velocity error ``v_d - v`` and does not fight commanded motion (None: ``v_d = 0``).
+        """
         cfg = self.config
         e = self.last_error
         e[:3] = target_pos_base_m - state.tcp_pos_base_m
@@ -207,9 +212,10 @@ class ImpedanceController:
         jac = state.jac_base
         twist = jac @ state.dq_rad_per_s
         self.last_twist = twist
+        verr = -twist if target_twist is None else target_twist - twist
         w = self._wrench
-        w[:3] = gains.stiffness_n_per_m * e[:3] - gains.damping_ns_per_m * twist[:3]
-        w[3:] = gains.rot_stiffness_nm_per_rad * e[3:] - gains.rot_damping_nms_per_rad * twist[3:]
+        w[:3] = gains.stiffness_n_per_m * e[:3] + gains.damping_ns_per_m * verr[:3]
+        w[3:] = gains.rot_stiffness_nm_per_rad * e[3:] + gains.rot_damping_nms_per_rad * verr[3:]
         tau_task = jac.T @ w
 
         # Null-space posture: dynamically consistent projector N = I - J^T Jbar^T.

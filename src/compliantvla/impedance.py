@@ -79,6 +79,44 @@ def orientation_damping(stiffness_nm_per_rad: np.ndarray, zeta: float = ORIENTAT
     return critical_damping(stiffness_nm_per_rad, 1.0, zeta)
 
 
+def orientation_damping_from_inertia(
+    stiffness_nm_per_rad: np.ndarray,
+    inertia_kg_m2: np.ndarray,
+    period_s: float,
+    zeta: float = ORIENTATION_ZETA,
+    max_ratio: float = 0.5,
+) -> np.ndarray:
+    """D_o = 2 zeta sqrt(K_o I) with I the rotational diagonal of Lambda, capped at ``max_ratio I / dt``.
+
+    An explicit damper at period dt is stable on an inertia I only while D dt / I < 2; the Panda's
+    wrist about the tool axis is ~0.013 kg m^2, so the unit-inertia D_o (2 * 0.707 * sqrt(K_o), ~20
+    Nm s/rad at K_o = 200) gives D dt / I ~ 1.5 at 1 kHz. The cap keeps a margin of 4.
+    """
+    inertia = np.maximum(np.asarray(inertia_kg_m2, dtype=np.float64), 1e-6)
+    d = critical_damping(stiffness_nm_per_rad, inertia, zeta)
+    return np.minimum(d, max_ratio * inertia / period_s)
+
+
+def stiffness_for_bandwidth(
+    stiffness_n_per_m: np.ndarray,
+    mass_kg: np.ndarray,
+    reference_mass_kg: float | None,
+    max_scale: float = 20.0,
+) -> np.ndarray:
+    """K scaled by M_eff / m_ref per axis (at least 1, at most ``max_scale``); None: unscaled.
+
+    The coach's N/m are meant for an arm whose effective mass is ``reference_mass_kg``; on an arm
+    with more (LIBERO's Panda carries joint armature: ~47/15/23 kg) the same K gives a lower natural
+    frequency sqrt(K / M). Scaling K by the mass ratio keeps the bandwidth, the "impedance range
+    scaled to match the hardware" of the paper.
+    """
+    k = np.asarray(stiffness_n_per_m, dtype=np.float64)
+    if reference_mass_kg is None:
+        return k
+    scale = np.clip(np.asarray(mass_kg, dtype=np.float64) / reference_mass_kg, 1.0, max_scale)
+    return k * scale
+
+
 def operational_space_inertia(jac: np.ndarray, mass_matrix: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     """Lambda = (J M^-1 J^T)^-1, regularised near singularities. Shape (m, m) for J (m, n)."""
     minv_jt = np.linalg.solve(mass_matrix, jac.T)
@@ -128,6 +166,12 @@ class FirstOrderFilter:
 
     def step(self, target: np.ndarray) -> np.ndarray:
         self.value += self.coefficient * (target - self.value)
+        return self.value
+
+    def step_fast_down(self, target: np.ndarray) -> np.ndarray:
+        """Like ``step`` but a target below the value is taken at once (lower gains are the safe way)."""
+        self.value += self.coefficient * (target - self.value)
+        np.minimum(self.value, target, out=self.value, where=target < self.value)
         return self.value
 
     @staticmethod

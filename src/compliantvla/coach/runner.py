@@ -22,6 +22,7 @@ clamp into the range, latencies and tokens. Every accepted reply is also appende
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import Counter
@@ -175,7 +176,9 @@ class CoachRunner:
     # --- scheduling -------------------------------------------------------------------------
 
     def due(self, time_s: float) -> bool:
-        return self._pending is None and time_s >= self._next_due_s
+        # The tolerance absorbs float time summed from env steps (0.05 * 10 = 0.49999...): without it
+        # a query due at 0.5 s went out one env step late and the period drifted to 0.55 s.
+        return self._pending is None and time_s >= self._next_due_s - 1e-6
 
     def maybe_request(self, time_s: float, make_input: Callable[[], CoachInput]) -> bool:
         """Start a request if one is due and none is in flight. Returns True if it started one."""
@@ -184,7 +187,13 @@ class CoachRunner:
         inp = make_input()
         req = _Request(inp, self._wall())
         self._pending = req
-        self._next_due_s = time_s + self.period_s
+        # The schedule is anchored (0, P, 2P, ...: every two action steps at P = 0.5 s), not re-based
+        # on the request time; a request that was blocked by one in flight goes out at the next
+        # grid point after now, never in a burst.
+        nxt = self._next_due_s + self.period_s
+        if nxt <= time_s + 1e-6:
+            nxt += self.period_s * math.ceil((time_s + 1e-6 - nxt) / self.period_s)
+        self._next_due_s = nxt
         self.stats.requests += 1
         threading.Thread(target=self._work, args=(req,), daemon=True, name="coach-request").start()
         return True

@@ -157,6 +157,9 @@ class LiberoEnv:
             benchmark="libero",
             notes=f"{spec.suite} #{spec.index}: {bench_task.name}; {spec.notes}",
             motion_axis_role=spec.motion_axis_role,
+            # OSC kp = 150 is Lambda-scaled: natural frequency sqrt(150) rad/s whatever the armature;
+            # the coach's 1500 N/m at 10 kg has the same, so M_eff / 10 kg scales K to OSC's bandwidth.
+            reference_mass_kg=None,
         )
         self.suite_name, self.suite_index = spec.suite, spec.index
         self._state = RobotState.zeros(7)

@@ -96,6 +96,8 @@ def _spec(task_id: str, instruction: str, steps: int, notes: str, lo: float, hi:
         benchmark="maniskill",
         notes=notes,
         motion_axis_role="free",
+        # PhysX contacts are rigid: first touches measured ~1.7e6 N/m (T1 descent: 394 N at 0.11 m/s, 8 kg)
+        contact_stiffness_n_per_m=1.7e6,
     )
 
 

@@ -64,6 +64,16 @@ def _trace_buffers(n: int) -> dict[str, Any]:
         "target_pos_m": np.zeros((n, 3)),
         "gripper": np.zeros(n),
         "phase": np.array([""] * n, dtype=object),
+        # adaptor internals (zeros in the baseline stage)
+        "coach_stiffness_n_per_m": np.zeros((n, 3)),  # the coach's advice, clamped
+        "filtered_stiffness_n_per_m": np.zeros((n, 3)),  # after the gain filter, before alpha/scale
+        "rot_stiffness_nm_per_rad": np.zeros((n, 3)),
+        "rot_damping_nms_per_rad": np.zeros((n, 3)),
+        "effective_mass_kg": np.zeros((n, 6)),  # diag(Lambda): kg, kg m^2
+        "tank_energy_j": np.zeros(n),
+        "speed_bound_m_per_s": np.full(n, np.inf),  # first-touch bound (inf: none)
+        "lead_bound_m": np.zeros((n, 3)),
+        "in_contact": np.zeros(n, dtype=bool),
     }
 
 
@@ -120,7 +130,7 @@ def run_episode(
         )
 
     if stage == "adaptor":
-        adaptor_cfg = cfg.adaptor.for_physics_rate(task.physics_hz)
+        adaptor_cfg = cfg.adaptor.for_task(task)
         if not cfg.realtime:  # the sim is paused between env steps: offline coaches run in lockstep
             adaptor_cfg = replace(adaptor_cfg, coach_lockstep_s=cfg.coach_lockstep_s)
         adaptor = Adaptor(coach, task.impedance_range, adaptor_cfg)
@@ -172,6 +182,15 @@ def run_episode(
                 tr["alpha"][step] = adaptor.alpha
                 tr["target_pos_m"][step] = adaptor.target_pos_base_m
                 tr["phase"][step] = adaptor.phase.value if adaptor.phase else ""
+                tr["coach_stiffness_n_per_m"][step] = adaptor._k_coach
+                tr["filtered_stiffness_n_per_m"][step] = adaptor._k_filter.value
+                tr["rot_stiffness_nm_per_rad"][step] = adaptor.gains.rot_stiffness_nm_per_rad
+                tr["rot_damping_nms_per_rad"][step] = adaptor.gains.rot_damping_nms_per_rad
+                tr["effective_mass_kg"][step] = adaptor.m_eff
+                tr["tank_energy_j"][step] = adaptor.tank.energy_j
+                tr["speed_bound_m_per_s"][step] = adaptor.target.speed_bound_m_per_s
+                tr["lead_bound_m"][step] = adaptor.target.lead_bound_m
+                tr["in_contact"][step] = adaptor.in_contact
             elif base_k is not None:
                 tr["stiffness_n_per_m"][step] = base_k.stiffness_n_per_m
                 tr["damping_ns_per_m"][step] = base_k.damping_ns_per_m

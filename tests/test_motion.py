@@ -1,0 +1,275 @@
+"""The adaptor's motion model (motion.py) and the gain-pipeline changes of issue 10: properties first,
+then the real MuJoCo arm (free-space drill, a blocked press held inside the force budget)."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from compliantvla import impedance as imp
+from compliantvla.adaptor import Adaptor, AdaptorConfig
+from compliantvla.coach.base import CoachInput, ImpedanceRange
+from compliantvla.coach.rules import RuleCoach
+from compliantvla.coach.runner import CoachRunner
+from compliantvla.controller import FRANKA_TORQUE_LIMIT_NM, orientation_error, rotvec_to_mat
+from compliantvla.envs.mujoco.r2_wipe import WipeBoard
+from compliantvla.motion import (
+    EquilibriumTarget,
+    MotionConfig,
+    directional_mass_kg,
+    touch_speed_limit_m_per_s,
+)
+
+DT, STEP = 0.001, 0.05
+K = np.full(3, 1000.0)
+D = 2 * 0.7 * np.sqrt(K * 10.0)
+LAM = np.diag([10.0, 5.0, 20.0])
+
+
+def _target(**kw) -> EquilibriumTarget:
+    t = EquilibriumTarget(MotionConfig(enabled=True, **kw), STEP, DT)
+    t.reset(np.zeros(3), np.eye(3))
+    return t
+
+
+def _ticks(t: EquilibriumTarget, pos, n=50, force=None, k=K, time0=0.0):
+    force, rot = np.zeros(3) if force is None else force, np.eye(3)
+    for i in range(n):
+        t.tick(time0 + i * DT, pos, rot, force, k, D, LAM, 1.7e5)
+
+
+def test_touch_speed_limit_is_the_iso_transient_contact_model():
+    v = touch_speed_limit_m_per_s(20.0, 1.7e5, 11.0)
+    assert v * math.sqrt(1.7e5 * 11.0) == pytest.approx(20.0)
+    assert touch_speed_limit_m_per_s(20.0, 0.0, 11.0) == math.inf
+    assert touch_speed_limit_m_per_s(20.0, float("nan"), 11.0) == math.inf
+
+
+def test_directional_mass_is_the_quadratic_form():
+    assert directional_mass_kg(LAM, np.array([0.0, 0.0, -2.0])) == pytest.approx(20.0)
+    u = np.array([1.0, 1.0, 0.0])
+    assert directional_mass_kg(LAM, u) == pytest.approx(7.5)
+
+
+def test_goal_integrates_rows_of_a_lagging_arm_up_to_the_lead_bound():
+    t = _target(lead_free_m=0.02)
+    arm = np.zeros(3)  # the arm does not move at all
+    for k in range(1, 4):
+        t.set_row(arm, np.eye(3), np.array([0.008, 0.0, 0.0]), np.zeros(3), guarded=False)
+        _ticks(t, arm)
+        assert t.goal_pos_m[0] == pytest.approx(min(0.008 * k, 0.02))
+    # the tick target reached the goal within the step and never passed it
+    assert t.pos_m[0] == pytest.approx(0.02)
+
+
+def test_ramp_stops_at_the_goal():
+    t = _target()
+    t.set_row(np.zeros(3), np.eye(3), np.array([0.01, -0.005, 0.0]), np.zeros(3), guarded=False)
+    xs = []
+    for i in range(80):
+        t.tick(i * DT, np.zeros(3), np.eye(3), np.zeros(3), K, D, LAM, 1.7e5)
+        xs.append(t.pos_m.copy())
+    xs = np.array(xs)
+    assert np.all(np.diff(xs[:, 0]) >= -1e-15) and xs[:, 0].max() == pytest.approx(0.01)
+    assert xs[:, 1].min() == pytest.approx(-0.005)
+    assert xs[25, 0] == pytest.approx(0.005, rel=0.05)  # half way at half the step: a ramp
+
+
+def test_contact_clips_the_lead_to_the_force_budget():
+    t = _target(contact_force_budget_n=20.0, onset_force_n=5.0)
+    k = np.array([400.0, 2000.0, 4000.0])
+    arm = np.zeros(3)
+    for _ in range(5):  # a policy that keeps pressing 2 cm per row into a wall
+        t.set_row(arm, np.eye(3), np.array([0.02, 0.02, 0.02]), np.zeros(3), guarded=False)
+        _ticks(t, arm, force=np.array([0.0, 0.0, 8.0]), k=k)
+    assert t.in_contact
+    assert np.all(k * np.abs(t.pos_m - arm) <= 20.0 + 1e-9)
+    assert np.allclose(t.lead_bound_m, np.minimum(0.02, 20.0 / k))
+    assert np.all(t.vel_m_per_s == 0.0)  # no feed-forward velocity in contact
+
+
+def test_contact_is_held_then_released():
+    t = _target(onset_force_n=5.0, contact_hold_s=0.1)
+    t.tick(0.0, np.zeros(3), np.eye(3), np.array([6.0, 0, 0]), K, D, LAM, 1.7e5)
+    assert t.in_contact
+    t.tick(0.05, np.zeros(3), np.eye(3), np.zeros(3), K, D, LAM, 1.7e5)
+    assert t.in_contact
+    t.tick(0.2, np.zeros(3), np.eye(3), np.zeros(3), K, D, LAM, 1.7e5)
+    assert not t.in_contact
+
+
+def test_guarded_approach_bounds_the_target_speed_and_the_lead():
+    t = _target(approach_guard=True, touch_force_n=20.0)
+    t.set_row(np.zeros(3), np.eye(3), np.array([0.0, 0.0, -0.01]), np.zeros(3), guarded=True)
+    start = t.pos_m.copy()
+    _ticks(t, np.zeros(3), n=50)
+    bound = touch_speed_limit_m_per_s(20.0, 1.7e5, 20.0)  # m_eff along -z: Lambda_zz
+    assert t.speed_bound_m_per_s == pytest.approx(bound)
+    assert np.linalg.norm(t.pos_m - start) <= bound * STEP + 1e-12
+    assert t.lead_bound_m[2] == pytest.approx(bound * D[2] / K[2] + 0.001)
+    # unguarded (fast commanded motion, coach not silent): no bound
+    u = _target(approach_guard=True)
+    u.set_row(np.zeros(3), np.eye(3), np.array([0.0, 0.0, -0.01]), np.zeros(3), guarded=False)
+    _ticks(u, np.zeros(3))
+    assert u.speed_bound_m_per_s == math.inf and u.pos_m[2] == pytest.approx(-0.01)
+
+
+def test_orientation_goal_integrates_and_is_clipped():
+    t = _target(lead_rot_rad=0.1, integrate_rotation=True)
+    for _ in range(4):
+        t.set_row(np.zeros(3), np.eye(3), np.zeros(3), np.array([0.0, 0.0, 0.04]), guarded=False)
+        _ticks(t, np.zeros(3))
+    lead = orientation_error(t.goal_rot, np.eye(3))
+    assert np.linalg.norm(lead) == pytest.approx(0.1)
+    assert np.linalg.norm(orientation_error(t.rot, np.eye(3))) <= 0.1 + 1e-9
+    assert np.allclose(orientation_error(rotvec_to_mat(np.array([0, 0, 0.1])), t.goal_rot), 0.0, atol=1e-9)
+
+
+def test_orientation_goal_is_rebased_on_the_measured_rotation_by_default():
+    t = _target(lead_rot_rad=0.5)
+    for _ in range(4):
+        t.set_row(np.zeros(3), np.eye(3), np.zeros(3), np.array([0.0, 0.0, 0.04]), guarded=False)
+        _ticks(t, np.zeros(3))
+    assert np.allclose(orientation_error(t.goal_rot, np.eye(3)), [0, 0, 0.04])
+
+
+def test_fast_down_filter_takes_decreases_at_once_and_filters_increases():
+    f = imp.FirstOrderFilter(np.array([1000.0, 1000.0]), 0.005)
+    out = f.step_fast_down(np.array([2000.0, 300.0]))
+    assert out[0] == pytest.approx(1005.0) and out[1] == 300.0
+
+
+def test_orientation_damping_cap_and_bandwidth_scaling():
+    d = imp.orientation_damping_from_inertia(np.array([200.0, 5000.0]), np.array([1.0, 0.013]), 0.001)
+    assert d[0] == pytest.approx(2 * 0.707 * math.sqrt(200.0))  # below the cap: critical damping
+    assert d[1] * 0.001 / 0.013 == pytest.approx(0.5)  # 2 * 0.707 sqrt(65) = 11.4 -> capped at 6.5
+    k = imp.stiffness_for_bandwidth(np.array([1500.0] * 3), np.array([47.0, 5.0, 500.0]), 10.0, 20.0)
+    assert np.allclose(k, [1500 * 4.7, 1500.0, 1500 * 20])
+    assert np.allclose(imp.stiffness_for_bandwidth(np.ones(3), np.full(3, 50.0), None), 1.0)
+
+
+def test_coach_queries_every_ten_env_steps_with_float_time():
+    runner = CoachRunner(RuleCoach(), fallback=RuleCoach(), period_s=0.5, min_latency_s=0.0, lockstep_s=1.0)
+
+    def inp(t):
+        return CoachInput(t, "x", np.zeros(6), np.zeros(3), False, np.zeros(3), ImpedanceRange(300, 1500))
+
+    t, asked = 0.0, []
+    for step in range(61):
+        runner.poll(t)
+        if runner.maybe_request(t, lambda t=t: inp(t)):
+            asked.append(step)
+        runner.poll(t)
+        t += 0.05  # float time summed per env step, as the sims do
+    assert asked == list(range(0, 61, 10))
+
+
+# --- on the real MuJoCo arm ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = WipeBoard(render=False)
+    yield e
+    e.close()
+
+
+def _run_rows(env, adaptor, rows, lift_first=True):
+    env.reset(0)
+    s = env.robot_state()
+
+    def make_input():
+        return CoachInput(
+            s.time_s,
+            "drill",
+            s.wrench_base_n.copy(),
+            np.zeros(3),
+            False,
+            np.zeros(3),
+            ImpedanceRange(300, 1500),
+        )
+
+    adaptor.reset(s, make_input)
+    peak, saturated = 0.0, 0
+    limit = np.asarray(FRANKA_TORQUE_LIMIT_NM)
+    for row in rows:
+        s = env.robot_state()
+        adaptor.on_env_step(s.time_s, make_input)
+        adaptor.set_action(s, row)
+        for _ in range(env.ticks_per_step):
+            s = env.robot_state()
+            peak = max(peak, float(np.max(np.abs(s.wrench_base_n[:3]))))
+            tau = adaptor.tick(s)
+            saturated += int(np.any(np.abs(tau) >= limit - 1e-9))
+            env.apply(tau, -1.0)
+            env.tick()
+        env.end_step()
+    return peak, saturated
+
+
+def _drill_rows():
+    """The stand-ins' largest rows (2 cm, 0.1 rad per env step) in free space above the table, each
+    move followed by two rows of rest (a policy stops before it turns back)."""
+    rest = [np.r_[np.zeros(6), -1.0]] * 2
+    rows = [np.array([0, 0, 0.4, 0, 0, 0, -1.0])] * 5 + rest
+    for axis, size, n in [(0, 0.4, 6), (1, 0.4, 6), (2, 0.4, 6), (3, 0.2, 5), (4, 0.2, 5), (5, 0.2, 5)]:
+        for sign in (1.0, -1.0):
+            r = np.zeros(7)
+            r[axis] = size * sign
+            r[6] = -1.0
+            rows += [r] * n + rest
+    return rows + rest * 5
+
+
+def test_free_space_drill_reads_no_force_and_stays_stable(env):
+    """Issue 10's drill on our MuJoCo arm: |F| < 2 N, no torque saturation, nothing non-finite. The
+    wrist sensor carries the hand (0.8 kg), so what it reads in free space is the hand's inertia:
+    with the motion target's ramp 1.4 N; the landed per-step target jump reads 5-8 N (measured)."""
+    cfg = AdaptorConfig(motion=MotionConfig(enabled=True))
+    ad = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), cfg.for_task(env.task))
+    peak, saturated = _run_rows(env, ad, _drill_rows())
+    assert peak < 2.0, f"free-space wrench {peak:.2f} N"
+    assert saturated == 0 and ad.controller.nonfinite_events == 0
+    landed = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), AdaptorConfig().for_task(env.task))
+    peak_landed, saturated_landed = _run_rows(env, landed, _drill_rows())
+    assert saturated_landed == 0 and landed.controller.nonfinite_events == 0
+    assert peak_landed > peak  # the ramp is what keeps the hand's inertial load small
+
+
+def test_pressing_into_the_table_stays_inside_the_force_budget(env):
+    """A policy that keeps commanding 2 cm per env step down into the whiteboard: with the motion
+    target the quasi-static force stays near the 20 N budget, whatever the commanded depth."""
+    cfg = AdaptorConfig(motion=MotionConfig(enabled=True, contact_force_budget_n=20.0))
+    cfg = replace(cfg.for_task(env.task), alpha_soft_threshold_n=25.0)
+    ad = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), cfg)
+    down = np.array([0, 0, -0.4, 0, 0, 0, -1.0])
+    env.reset(0)
+    s = env.robot_state()
+
+    def make_input():
+        return CoachInput(
+            s.time_s,
+            "press",
+            s.wrench_base_n.copy(),
+            np.zeros(3),
+            False,
+            np.zeros(3),
+            ImpedanceRange(300, 1500),
+        )
+
+    ad.reset(s, make_input)
+    fz = []
+    for _ in range(120):
+        s = env.robot_state()
+        ad.on_env_step(s.time_s, make_input)
+        ad.set_action(s, down)
+        for _ in range(env.ticks_per_step):
+            s = env.robot_state()
+            env.apply(ad.tick(s), -1.0)
+            env.tick()
+        env.end_step()
+        fz.append(abs(env.robot_state().wrench_base_n[2]))
+    fz = np.array(fz)
+    assert fz.max() > 5.0  # it did reach the surface
+    assert np.median(fz[-40:]) <= 22.0, f"held press {np.median(fz[-40:]):.1f} N"
