@@ -159,7 +159,7 @@ class LiberoEnv:
             motion_axis_role=spec.motion_axis_role,
             # OSC kp = 150 is Lambda-scaled: natural frequency sqrt(150) rad/s whatever the armature;
             # the coach's 1500 N/m at 10 kg has the same, so M_eff / 10 kg scales K to OSC's bandwidth.
-            reference_mass_kg=None,
+            reference_mass_kg=10.0,
         )
         self.suite_name, self.suite_index = spec.suite, spec.index
         self._state = RobotState.zeros(7)
