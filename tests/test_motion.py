@@ -15,6 +15,8 @@ from compliantvla.coach.runner import CoachRunner
 from compliantvla.controller import FRANKA_TORQUE_LIMIT_NM, orientation_error, rotvec_to_mat
 from compliantvla.envs.mujoco.r2_wipe import WipeBoard
 from compliantvla.motion import (
+    ApproachConfig,
+    ApproachLimiter,
     EquilibriumTarget,
     MotionConfig,
     directional_mass_kg,
@@ -23,7 +25,6 @@ from compliantvla.motion import (
 
 DT, STEP = 0.001, 0.05
 K = np.full(3, 1000.0)
-D = 2 * 0.7 * np.sqrt(K * 10.0)
 LAM = np.diag([10.0, 5.0, 20.0])
 
 
@@ -33,10 +34,9 @@ def _target(**kw) -> EquilibriumTarget:
     return t
 
 
-def _ticks(t: EquilibriumTarget, pos, n=50, force=None, k=K, time0=0.0):
-    force, rot = np.zeros(3) if force is None else force, np.eye(3)
-    for i in range(n):
-        t.tick(time0 + i * DT, pos, rot, force, k, D, LAM, 1.7e5)
+def _ticks(t: EquilibriumTarget, pos, n=50, in_contact=False, k=K):
+    for _ in range(n):
+        t.tick(pos, np.eye(3), in_contact, k)
 
 
 def test_touch_speed_limit_is_the_iso_transient_contact_model():
@@ -56,7 +56,7 @@ def test_goal_integrates_rows_of_a_lagging_arm_up_to_the_lead_bound():
     t = _target(lead_free_m=0.02)
     arm = np.zeros(3)  # the arm does not move at all
     for k in range(1, 4):
-        t.set_row(arm, np.eye(3), np.array([0.008, 0.0, 0.0]), np.zeros(3), guarded=False)
+        t.set_row(arm, np.eye(3), np.array([0.008, 0.0, 0.0]), np.zeros(3))
         _ticks(t, arm)
         assert t.goal_pos_m[0] == pytest.approx(min(0.008 * k, 0.02))
     # the tick target reached the goal within the step and never passed it
@@ -65,10 +65,10 @@ def test_goal_integrates_rows_of_a_lagging_arm_up_to_the_lead_bound():
 
 def test_ramp_stops_at_the_goal():
     t = _target()
-    t.set_row(np.zeros(3), np.eye(3), np.array([0.01, -0.005, 0.0]), np.zeros(3), guarded=False)
+    t.set_row(np.zeros(3), np.eye(3), np.array([0.01, -0.005, 0.0]), np.zeros(3))
     xs = []
-    for i in range(80):
-        t.tick(i * DT, np.zeros(3), np.eye(3), np.zeros(3), K, D, LAM, 1.7e5)
+    for _ in range(80):
+        t.tick(np.zeros(3), np.eye(3), False, K)
         xs.append(t.pos_m.copy())
     xs = np.array(xs)
     assert np.all(np.diff(xs[:, 0]) >= -1e-15) and xs[:, 0].max() == pytest.approx(0.01)
@@ -77,48 +77,55 @@ def test_ramp_stops_at_the_goal():
 
 
 def test_contact_clips_the_lead_to_the_force_budget():
-    t = _target(contact_force_budget_n=20.0, onset_force_n=5.0)
+    t = _target(contact_force_budget_n=20.0)
     k = np.array([400.0, 2000.0, 4000.0])
     arm = np.zeros(3)
     for _ in range(5):  # a policy that keeps pressing 2 cm per row into a wall
-        t.set_row(arm, np.eye(3), np.array([0.02, 0.02, 0.02]), np.zeros(3), guarded=False)
-        _ticks(t, arm, force=np.array([0.0, 0.0, 8.0]), k=k)
-    assert t.in_contact
+        t.set_row(arm, np.eye(3), np.array([0.02, 0.02, 0.02]), np.zeros(3))
+        _ticks(t, arm, in_contact=True, k=k)
     assert np.all(k * np.abs(t.pos_m - arm) <= 20.0 + 1e-9)
     assert np.allclose(t.lead_bound_m, np.minimum(0.02, 20.0 / k))
     assert np.all(t.vel_m_per_s == 0.0)  # no feed-forward velocity in contact
 
 
-def test_contact_is_held_then_released():
-    t = _target(onset_force_n=5.0, contact_hold_s=0.1)
-    t.tick(0.0, np.zeros(3), np.eye(3), np.array([6.0, 0, 0]), K, D, LAM, 1.7e5)
-    assert t.in_contact
-    t.tick(0.05, np.zeros(3), np.eye(3), np.zeros(3), K, D, LAM, 1.7e5)
-    assert t.in_contact
-    t.tick(0.2, np.zeros(3), np.eye(3), np.zeros(3), K, D, LAM, 1.7e5)
-    assert not t.in_contact
+def _limiter(**kw) -> ApproachLimiter:
+    return ApproachLimiter(ApproachConfig(enabled=True, **kw))
 
 
-def test_guarded_approach_bounds_the_target_speed_and_the_lead():
-    t = _target(approach_guard=True, touch_force_n=20.0)
-    t.set_row(np.zeros(3), np.eye(3), np.array([0.0, 0.0, -0.01]), np.zeros(3), guarded=True)
-    start = t.pos_m.copy()
-    _ticks(t, np.zeros(3), n=50)
-    bound = touch_speed_limit_m_per_s(20.0, 1.7e5, 20.0)  # m_eff along -z: Lambda_zz
-    assert t.speed_bound_m_per_s == pytest.approx(bound)
-    assert np.linalg.norm(t.pos_m - start) <= bound * STEP + 1e-12
-    assert t.lead_bound_m[2] == pytest.approx(bound * D[2] / K[2] + 0.001)
-    # unguarded (fast commanded motion, coach not silent): no bound
-    u = _target(approach_guard=True)
-    u.set_row(np.zeros(3), np.eye(3), np.array([0.0, 0.0, -0.01]), np.zeros(3), guarded=False)
-    _ticks(u, np.zeros(3))
-    assert u.speed_bound_m_per_s == math.inf and u.pos_m[2] == pytest.approx(-0.01)
+def test_approach_limiter_brakes_each_commanded_axis_to_the_touch_speed():
+    lim = _limiter(touch_force_n=20.0, braking_time_s=0.01)
+    # a slow row along x and down: both axes guarded
+    lim.set_row(np.array([0.004, 0.0, -0.003]), STEP, guarded=False)
+    v = np.array([0.05, 0.0, -0.05])
+    brake = lim.tick(v, np.zeros(3), False, False, LAM, 1.7e5)
+    bx = touch_speed_limit_m_per_s(20.0, 1.7e5, 10.0)
+    bz = touch_speed_limit_m_per_s(20.0, 1.7e5, 20.0)
+    assert brake[0] == pytest.approx(-(10.0 / 0.01) * (0.05 - bx))
+    assert brake[2] == pytest.approx((20.0 / 0.01) * (0.05 - bz))
+    assert brake[1] == 0.0 and lim.speed_bound_m_per_s == pytest.approx(bz)
+    # moving away from the commanded direction, or below the bound: no brake
+    assert not lim.tick(-v, np.zeros(3), False, False, LAM, 1.7e5).any()
+    assert not lim.tick(np.array([0.5 * bx, 0, 0]), np.zeros(3), False, False, LAM, 1.7e5).any()
+
+
+def test_approach_limiter_is_off_for_fast_rows_and_while_touching():
+    lim = _limiter()
+    lim.set_row(np.array([0.02, 0.0, 0.0]), STEP, guarded=False)  # 40 cm/s: transport
+    assert not lim.tick(np.array([0.4, 0, 0]), np.zeros(3), False, False, LAM, 1.7e5).any()
+    lim.set_row(np.array([0.02, 0.0, 0.0]), STEP, guarded=True)  # the coach says Approaching
+    assert lim.tick(np.array([0.4, 0, 0]), np.zeros(3), False, False, LAM, 1.7e5)[0] < 0
+    # touching: nothing braked, and the contact normal is remembered (the force pushes out of it)
+    assert not lim.tick(np.array([0.1, 0, 0]), np.array([0, 0, 8.0]), True, True, LAM, 1.7e5).any()
+    # off the surface again within the hold: a return into the surface is braked, along -z only
+    b = lim.tick(np.array([0.3, 0, -0.1]), np.zeros(3), False, True, LAM, 1.7e5)
+    assert b[0] == 0.0 and b[2] > 0
+    assert not ApproachLimiter(ApproachConfig()).tick(np.ones(3), np.zeros(3), False, True, LAM, 1e5).any()
 
 
 def test_orientation_goal_integrates_and_is_clipped():
     t = _target(lead_rot_rad=0.1, integrate_rotation=True)
     for _ in range(4):
-        t.set_row(np.zeros(3), np.eye(3), np.zeros(3), np.array([0.0, 0.0, 0.04]), guarded=False)
+        t.set_row(np.zeros(3), np.eye(3), np.zeros(3), np.array([0.0, 0.0, 0.04]))
         _ticks(t, np.zeros(3))
     lead = orientation_error(t.goal_rot, np.eye(3))
     assert np.linalg.norm(lead) == pytest.approx(0.1)
@@ -129,7 +136,7 @@ def test_orientation_goal_integrates_and_is_clipped():
 def test_orientation_goal_is_rebased_on_the_measured_rotation_by_default():
     t = _target(lead_rot_rad=0.5)
     for _ in range(4):
-        t.set_row(np.zeros(3), np.eye(3), np.zeros(3), np.array([0.0, 0.0, 0.04]), guarded=False)
+        t.set_row(np.zeros(3), np.eye(3), np.zeros(3), np.array([0.0, 0.0, 0.04]))
         _ticks(t, np.zeros(3))
     assert np.allclose(orientation_error(t.goal_rot, np.eye(3)), [0, 0, 0.04])
 
@@ -273,3 +280,27 @@ def test_pressing_into_the_table_stays_inside_the_force_budget(env):
     fz = np.array(fz)
     assert fz.max() > 5.0  # it did reach the surface
     assert np.median(fz[-40:]) <= 22.0, f"held press {np.median(fz[-40:]):.1f} N"
+
+
+def test_bandwidth_scale_applies_out_of_contact_only(env):
+    """LIBERO-style scaling (M_eff / m_ref per axis, at most 5x) in free motion; the coach's own N/m
+    as soon as the low-passed force passes the contact onset."""
+    env.reset(0)
+    s = env.robot_state()
+    cfg = AdaptorConfig(reference_mass_kg=1.0, energy_tank=False).for_task(env.task)
+
+    def make_input():
+        return CoachInput(0.0, "x", np.zeros(6), np.zeros(3), False, np.zeros(3), ImpedanceRange(300, 1500))
+
+    ad = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), cfg)
+    ad.reset(s, make_input)
+    ad.set_action(s, np.zeros(7))
+    ad.tick(s)
+    scale = np.clip(np.diag(ad.controller.last_lambda)[:3] / 1.0, 1.0, 5.0)
+    assert not ad.in_contact
+    np.testing.assert_allclose(ad.k_final, ad._k_filter.value * scale)
+    s.wrench_base_n[:3] = [0.0, 0.0, 8.0]
+    for _ in range(30):  # the 20 ms low-pass passes 5 N
+        ad.tick(s)
+    assert ad.touching and ad.in_contact
+    np.testing.assert_allclose(ad.k_final, ad._k_filter.value * ad.alpha)

@@ -41,7 +41,7 @@ from compliantvla.coach.base import Advice, Coach, CoachInput, ImpedanceRange, P
 from compliantvla.coach.rules import RuleCoach
 from compliantvla.coach.runner import CoachRunner
 from compliantvla.controller import ControllerConfig, Gains, ImpedanceController, RobotState, rotvec_to_mat
-from compliantvla.motion import EquilibriumTarget, MotionConfig
+from compliantvla.motion import ApproachConfig, ApproachLimiter, EquilibriumTarget, MotionConfig
 from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
 
 log = logging.getLogger(__name__)
@@ -94,6 +94,12 @@ class AdaptorConfig:
     # stays in the coach's N/m (contact = the low-passed |F| above the motion config's onset, held
     # for its contact_hold_s).
     scale_in_contact: bool = False
+    # contact as the adaptor sees it, at the tick: the 20 ms low-passed |F| above the onset
+    # ("touching"), held for contact_hold_s ("in contact"; the force budget and the bandwidth
+    # scale use it, the approach limiter brakes a hand that left the surface within it)
+    contact_onset_force_n: float = 5.0
+    contact_hold_s: float = 0.5
+    approach: ApproachConfig = field(default_factory=ApproachConfig)
 
     def for_task(self, task) -> AdaptorConfig:
         """This config with the task's rates and motion model filled in where it leaves them open."""
@@ -155,6 +161,9 @@ class Adaptor:
         )
         self.controller = ImpedanceController(cfg.controller)
         self.target = EquilibriumTarget(cfg.motion, cfg.control_period_s, cfg.physics_period_s)
+        self.approach = ApproachLimiter(cfg.approach)
+        self.touching = False
+        self._brake_wrench = np.zeros(6)
         self._target_twist = np.zeros(6)
         self.m_eff = np.ones(6)
         self.in_contact = False
@@ -195,6 +204,8 @@ class Adaptor:
         self.target_pos_base_m = state.tcp_pos_base_m.copy()
         self.target_rot_base = state.tcp_rot_base.copy()
         self.target.reset(state.tcp_pos_base_m, state.tcp_rot_base)
+        self.approach.reset()
+        self.touching = False
         self._target_twist[:] = 0.0
         self.commanded_motion_m = np.zeros(3)
         self.runner.reset(make_input)  # the coach may prepare for this episode's instruction
@@ -219,15 +230,12 @@ class Adaptor:
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         self.commanded_motion_m = POSITION_SCALE_M * a[:3]
         self.gripper = float(a[6])
+        # the coach off the safety path: its silence counts as "may be about to touch"
+        guarded = self.using_fallback or self.advice is None or self.phase is Phase.APPROACHING
+        self.approach.set_row(self.commanded_motion_m, self.config.control_period_s, guarded)
         if self.config.motion.enabled:
-            # the coach off the safety path: its silence counts as "may be about to touch"
-            guarded = self.using_fallback or self.advice is None or self.phase is Phase.APPROACHING
             self.target.set_row(
-                state.tcp_pos_base_m,
-                state.tcp_rot_base,
-                self.commanded_motion_m,
-                ROTATION_SCALE_RAD * a[3:6],
-                guarded,
+                state.tcp_pos_base_m, state.tcp_rot_base, self.commanded_motion_m, ROTATION_SCALE_RAD * a[3:6]
             )
             return
         self.target_pos_base_m = state.tcp_pos_base_m + self.commanded_motion_m
@@ -294,10 +302,10 @@ class Adaptor:
             k_filt = self._k_filter.step(self._k_coach)
         m_eff = self.controller.prepare(state)
         self.m_eff = m_eff
-        mc = cfg.motion
-        if float(self._force_lp @ self._force_lp) > mc.onset_force_n * mc.onset_force_n:
+        self.touching = float(self._force_lp @ self._force_lp) > cfg.contact_onset_force_n**2
+        if self.touching:
             self._last_contact_s = state.time_s
-        self.in_contact = state.time_s - self._last_contact_s <= mc.contact_hold_s
+        self.in_contact = state.time_s - self._last_contact_s <= cfg.contact_hold_s
         ref_mass = None if (self.in_contact and not cfg.scale_in_contact) else cfg.reference_mass_kg
         k_scaled = imp.stiffness_for_bandwidth(k_filt, m_eff[:3], ref_mass, cfg.max_stiffness_scale)
         k_prop = np.maximum(k_scaled * self.alpha, cfg.limits.stiffness_min_n_per_m)
@@ -332,26 +340,34 @@ class Adaptor:
                     cfg.orientation_damping_max_ratio * np.maximum(m_eff[3:], 1e-6) / cfg.physics_period_s,
                     out=g.rot_damping_nms_per_rad,
                 )
+        # A point contact meets the translational inertia with the wrist free to turn:
+        # (J_p M^-1 J_p^T)^-1, not the position block of the 6x6 Lambda (which holds rotation).
+        lam_pos = np.linalg.inv(state.jac_base[:3] @ self.controller._minv_jt[:, :3] + 1e-6 * np.eye(3))
         twist = None
         if cfg.motion.enabled:
             tgt = self.target
-            tgt.tick(
-                state.time_s,
-                state.tcp_pos_base_m,
-                state.tcp_rot_base,
-                self._force_lp,
-                k_prop,
-                g.damping_ns_per_m,
-                self.controller.last_lambda[:3, :3],
-                cfg.contact_stiffness_n_per_m or 0.0,
-            )
+            tgt.tick(state.tcp_pos_base_m, state.tcp_rot_base, self.in_contact, k_prop)
             self.target_pos_base_m = tgt.pos_m
             self.target_rot_base = tgt.rot
             if cfg.motion.feedforward:
                 self._target_twist[:3] = tgt.vel_m_per_s
                 self._target_twist[3:] = tgt.ang_vel_rad_per_s
                 twist = self._target_twist
-        tau = self.controller.compute(state, self.target_pos_base_m, self.target_rot_base, g, twist)
+        extra = None
+        if cfg.approach.enabled:
+            v = state.jac_base[:3] @ state.dq_rad_per_s
+            brake = self.approach.tick(
+                v,
+                self._force_lp,
+                self.touching,
+                self.in_contact,
+                lam_pos,
+                cfg.contact_stiffness_n_per_m or 0.0,
+            )
+            if brake.any():
+                self._brake_wrench[:3] = brake
+                extra = self._brake_wrench
+        tau = self.controller.compute(state, self.target_pos_base_m, self.target_rot_base, g, twist, extra)
         if cfg.energy_tank:
             v = self.controller.last_twist[:3]
             if twist is not None:

@@ -25,7 +25,7 @@ def _tasks(text: str) -> tuple[str, ...]:
 def _protocol(args: argparse.Namespace):
     from compliantvla.adaptor import AdaptorConfig
     from compliantvla.evaluation.protocol import ProtocolConfig
-    from compliantvla.motion import MotionConfig
+    from compliantvla.motion import ApproachConfig, MotionConfig
     from compliantvla.policies.chunking import ChunkingConfig
 
     # validates --replan-steps/--lookahead-steps/--blend-steps here, not in every worker
@@ -46,11 +46,8 @@ def _protocol(args: argparse.Namespace):
             coach_period_s=args.coach_period,
             coach_timeout_s=args.coach_timeout,
             coach_grace_s=args.coach_grace,
-            motion=MotionConfig(
-                enabled=args.motion_target,
-                approach_guard=args.approach_guard,
-                feedforward=args.feedforward,
-            ),
+            motion=MotionConfig(enabled=args.motion_target, feedforward=args.feedforward),
+            approach=ApproachConfig(enabled=args.approach_limit),
         ),
     )
 
@@ -143,9 +140,10 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
         "contact force budget (motion.py; off by default, see docs/RESULTS.md)",
     )
     p.add_argument(
-        "--approach-guard",
+        "--approach-limit",
         action="store_true",
-        help="with --motion-target: bound the speed before a first touch (ISO/TS 15066, F = v sqrt(k m))",
+        help="adaptor: brake the approach to the first-touch speed (ISO/TS 15066, F = v sqrt(k m); "
+        "off by default, see docs/RESULTS.md)",
     )
     p.add_argument(
         "--feedforward",

@@ -194,11 +194,13 @@ class ImpedanceController:
         target_rot_base: np.ndarray,
         gains: Gains,
         target_twist: np.ndarray | None = None,
+        extra_wrench_base: np.ndarray | None = None,
     ) -> np.ndarray:
         """Joint torques (n,) for this tick. ``prepare(state)`` must have run for this state.
 
         ``target_twist`` (6,) [m/s; rad/s]: the target's own velocity; the damper then acts on the
         velocity error ``v_d - v`` and does not fight commanded motion (None: ``v_d = 0``).
+        ``extra_wrench_base`` (6,) [N; Nm]: added to the impedance wrench (the approach brake).
         """
         cfg = self.config
         e = self.last_error
@@ -216,6 +218,8 @@ class ImpedanceController:
         w = self._wrench
         w[:3] = gains.stiffness_n_per_m * e[:3] + gains.damping_ns_per_m * verr[:3]
         w[3:] = gains.rot_stiffness_nm_per_rad * e[3:] + gains.rot_damping_nms_per_rad * verr[3:]
+        if extra_wrench_base is not None:
+            w += extra_wrench_base
         tau_task = jac.T @ w
 
         # Null-space posture: dynamically consistent projector N = I - J^T Jbar^T.

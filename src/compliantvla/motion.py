@@ -18,12 +18,17 @@ small temporaries):
   ``onset_force_n``, held for ``contact_hold_s``), the lead on each axis is clipped to
   ``contact_force_budget_n / K_i``: the spring can never press harder than the budget, whatever the
   policy commands, and this acts at the tick, before any coach reply.
-- **An impact-aware approach.** While no contact is established and the arm may be about to touch
-  something (``guarded``: the coach says Approaching, or it is silent, or the policy's commanded
-  speed is slow, as a VLA's is near objects), the target's speed is bounded so a first touch stays
-  under ``touch_force_n``: ISO/TS 15066's transient-contact model ``F_peak = v sqrt(k_c m_eff)``
-  gives ``v_max = F / sqrt(k_c m_eff)`` with m_eff = u^T Lambda u along the motion direction u and
-  k_c the contact stiffness of the backend (``TaskSpec.contact_stiffness_n_per_m``).
+- **An impact-aware approach** (``ApproachLimiter``, independent of the target). A first touch
+  peaks at ISO/TS 15066's transient-contact ``F_peak = v sqrt(k_c m)``: with m = u^T Lambda_p u
+  along the approach direction u and k_c the backend's contact stiffness
+  (``TaskSpec.contact_stiffness_n_per_m``, measured with ``scripts/first_touch.py``), a touch stays
+  under ``touch_force_n`` below ``v_max = F / sqrt(k_c m)``. The limiter brakes the TCP's speed
+  along u down to v_max with a damper of time constant ``braking_time_s``, wherever a touch is
+  expected: just after a contact while the hand is off the surface again (u = into the last
+  contact; a wiping pad or a pusher that bounces comes back slowly) and, before any contact, while
+  the arm may be about to touch something (u = the commanded motion; the coach says Approaching or
+  is silent, or the policy's commanded speed is slow, as a VLA's is near objects). While the hand
+  touches, nothing is braked: no impact can happen where contact already is.
 
 Orientation follows the same integration and ramp, with the lead clipped to ``lead_rot_rad``.
 """
@@ -46,14 +51,7 @@ class MotionConfig:
     enabled: bool = True
     lead_free_m: float = 0.02  # largest |goal - x| per axis without contact
     lead_rot_rad: float = 0.1  # largest rotation between the orientation goal and the TCP
-    contact_force_budget_n: float = 20.0  # K_i |lead_i| <= budget once contact is established
-    onset_force_n: float = 5.0  # low-passed |F| that establishes contact (at the tick)
-    contact_hold_s: float = 0.5  # contact stays established this long after the force drops
-    touch_force_n: float = 20.0  # the first-touch peak the approach bound aims at
-    slow_command_m_per_s: float = 0.15  # commanded speeds below this are "approaching"
-    approach_guard: bool = False  # off by default: measured, it times R1 out (docs/RESULTS.md)
-    min_speed_m_per_s: float = 0.005  # the approach bound never goes below this
-    guard_lead_floor_m: float = 0.001  # the guarded lead bound (bound D / K) plus this
+    contact_force_budget_n: float = 20.0  # K_i |lead_i| <= budget while in contact
     # Rotations re-based on the measured orientation (the landed semantics) unless True: the stand-ins
     # command a chunk's rotation as one repeated P-correction of the current error, which an
     # integrated goal would count once per row (measured: oscillation on ManiSkill T1).
@@ -98,10 +96,6 @@ class EquilibriumTarget:
         self.ang_vel_rad_per_s = np.zeros(3)
         self._ramp_vel = np.zeros(3)
         self._ramp_ang_vel = np.zeros(3)
-        self.speed_bound_m_per_s = math.inf
-        self.guarded = False
-        self.in_contact = False
-        self._last_contact_s = -math.inf
         self.lead_bound_m = np.full(3, config.lead_free_m)
 
     def reset(self, pos_m: np.ndarray, rot: np.ndarray) -> None:
@@ -113,30 +107,15 @@ class EquilibriumTarget:
         self.ang_vel_rad_per_s[:] = 0.0
         self._ramp_vel[:] = 0.0
         self._ramp_ang_vel[:] = 0.0
-        self.speed_bound_m_per_s = math.inf
-        self.guarded = False
-        self.in_contact = False
-        self._last_contact_s = -math.inf
         self.lead_bound_m[:] = self.config.lead_free_m
 
     # --- env-step rate ---------------------------------------------------------------------
 
     def set_row(
-        self,
-        pos_m: np.ndarray,
-        rot: np.ndarray,
-        delta_pos_m: np.ndarray,
-        delta_rotvec_rad: np.ndarray,
-        guarded: bool,
+        self, pos_m: np.ndarray, rot: np.ndarray, delta_pos_m: np.ndarray, delta_rotvec_rad: np.ndarray
     ) -> None:
-        """A new row: move the goal by the row's delta, clip its lead, start the ramp toward it.
-
-        ``guarded``: the caller's judgement that the arm may be about to touch something (coach
-        phase, coach silence); a slow commanded speed adds to it here.
-        """
+        """A new row: move the goal by the row's delta, clip its lead, start the ramp toward it."""
         cfg = self.config
-        commanded_speed = float(np.linalg.norm(delta_pos_m)) / self.step_period_s
-        self.guarded = cfg.approach_guard and (guarded or 1e-3 < commanded_speed < cfg.slow_command_m_per_s)
         self.goal_pos_m += delta_pos_m
         np.clip(self.goal_pos_m, pos_m - self.lead_bound_m, pos_m + self.lead_bound_m, out=self.goal_pos_m)
         base_rot = self.goal_rot if cfg.integrate_rotation else rot
@@ -151,24 +130,12 @@ class EquilibriumTarget:
     # --- physics rate ----------------------------------------------------------------------
 
     def tick(
-        self,
-        time_s: float,
-        pos_m: np.ndarray,
-        rot: np.ndarray,
-        force_lp_n: np.ndarray,
-        stiffness_n_per_m: np.ndarray,
-        damping_ns_per_m: np.ndarray,
-        lambda_pos: np.ndarray,
-        contact_stiffness_n_per_m: float,
+        self, pos_m: np.ndarray, rot: np.ndarray, in_contact: bool, stiffness_n_per_m: np.ndarray
     ) -> None:
-        """Advance the tick target by one period; update contact, the lead and speed bounds."""
+        """Advance the tick target by one period; ``in_contact`` clips the lead to the force budget."""
         cfg = self.config
         dt = self.period_s
-        f_lp = math.sqrt(float(force_lp_n @ force_lp_n))
-        if f_lp > cfg.onset_force_n:
-            self._last_contact_s = time_s
-        self.in_contact = time_s - self._last_contact_s <= cfg.contact_hold_s
-        if self.in_contact:
+        if in_contact:
             np.minimum(
                 cfg.lead_free_m,
                 cfg.contact_force_budget_n / np.maximum(stiffness_n_per_m, 1e-6),
@@ -176,27 +143,7 @@ class EquilibriumTarget:
             )
         else:
             self.lead_bound_m[:] = cfg.lead_free_m
-
-        v = self._ramp_vel
-        speed = math.sqrt(float(v @ v))
-        bound = math.inf
-        if self.guarded and not self.in_contact and speed > 0.0:
-            m_dir = directional_mass_kg(lambda_pos, v)
-            bound = max(
-                cfg.min_speed_m_per_s,
-                touch_speed_limit_m_per_s(cfg.touch_force_n, contact_stiffness_n_per_m, m_dir),
-            )
-        self.speed_bound_m_per_s = bound
-        if bound < math.inf:
-            # The spring alone drives the arm at about K e / D: a lead above bound D / K would push
-            # it past the bound however slowly the target itself moves.
-            np.minimum(
-                self.lead_bound_m,
-                bound * damping_ns_per_m / np.maximum(stiffness_n_per_m, 1e-6) + cfg.guard_lead_floor_m,
-                out=self.lead_bound_m,
-            )
-        scale = 1.0 if speed <= bound else bound / speed
-        step = v * (scale * dt)
+        step = self._ramp_vel * dt
         remaining = self.goal_pos_m - self.pos_m
         # stop at the goal, per axis (the ramp never overshoots it)
         step = np.where(np.abs(step) > np.abs(remaining), remaining, step)
@@ -205,10 +152,10 @@ class EquilibriumTarget:
         clipped = (self.pos_m < lo) | (self.pos_m > hi)
         np.clip(self.pos_m, lo, hi, out=self.pos_m)
         np.clip(self.goal_pos_m, lo, hi, out=self.goal_pos_m)
-        # feed-forward only for the ramp's own motion: a target dragged by the lead clip is not
-        # commanded motion (feeding its velocity forward would cancel the damping of an overshoot)
-        # In contact none at all: D v_d would press beyond the force budget on a blocked axis.
-        if self.in_contact:
+        # Feed-forward only for the ramp's own motion (a target dragged by the lead clip is not
+        # commanded motion: its velocity would cancel the damping of an overshoot), and none in
+        # contact (D v_d would press beyond the force budget on a blocked axis).
+        if in_contact:
             self.vel_m_per_s[:] = 0.0
         else:
             self.vel_m_per_s[:] = np.where(clipped, 0.0, step / dt)
@@ -220,9 +167,109 @@ class EquilibriumTarget:
         stp_n = math.sqrt(float(w_step @ w_step))
         w = rem if stp_n >= rem_n else w_step
         self.rot[:] = rotvec_to_mat(w) @ self.rot
-        self.ang_vel_rad_per_s[:] = 0.0 if self.in_contact else w / dt
+        self.ang_vel_rad_per_s[:] = 0.0 if in_contact else w / dt
         lead = orientation_error(self.rot, rot)
         ang = math.sqrt(float(lead @ lead))
         if ang > cfg.lead_rot_rad:
             self.rot[:] = rotvec_to_mat(lead * (cfg.lead_rot_rad / ang)) @ rot
             self.ang_vel_rad_per_s[:] = 0.0
+
+
+@dataclass(frozen=True)
+class ApproachConfig:
+    """Knobs of the impact-aware approach (``ApproachLimiter``), with units.
+
+    Off by default: on R1/R2 tuning seeds 0-9 the gated limiter changed the episodes tripping the
+    1 kHz verdict by -2 to +2 of 10, and braking every commanded axis (no gating) removed most
+    trips but timed every episode out (docs/RESULTS.md, "First touches").
+    """
+
+    enabled: bool = False
+    touch_force_n: float = 20.0  # the first-touch peak the speed bound aims at
+    slow_command_m_per_s: float = 0.15  # commanded speeds below this are "approaching"
+    braking_time_s: float = 0.01  # the brake's damper: D = m_eff / braking_time_s
+    min_speed_m_per_s: float = 0.01  # the bound never goes below this
+    axis_share: float = 0.2  # an axis is braked where the commanded direction has this share of it
+
+
+class ApproachLimiter:
+    """Brakes the TCP along the direction a touch is expected to the ISO/TS 15066 touch speed.
+
+    ``set_row`` (env-step rate) says whether the arm may be about to touch something and along
+    which direction; ``tick`` (physics rate) returns the braking force [N] (base frame) to add to
+    the Cartesian wrench, zero while the hand touches or nothing is expected.
+    """
+
+    def __init__(self, config: ApproachConfig) -> None:
+        self.config = config
+        self.speed_bound_m_per_s = math.inf
+        self.brake_n = np.zeros(3)
+        self._approach_dir = np.zeros(3)  # unit commanded motion while guarded, else 0
+        self._contact_dir = np.zeros(3)  # unit vector into the last contact
+        self.guarded = False
+
+    def reset(self) -> None:
+        self.speed_bound_m_per_s = math.inf
+        self.brake_n[:] = 0.0
+        self._approach_dir[:] = 0.0
+        self._contact_dir[:] = 0.0
+        self.guarded = False
+
+    def set_row(self, commanded_motion_m: np.ndarray, step_period_s: float, guarded: bool) -> None:
+        """``guarded``: the caller's judgement (coach phase Approaching, coach silent); a slow
+        commanded speed adds to it here."""
+        n = float(np.linalg.norm(commanded_motion_m))
+        speed = n / step_period_s
+        self.guarded = (
+            self.config.enabled and n > 1e-6 and (guarded or speed < self.config.slow_command_m_per_s)
+        )
+        if self.guarded:
+            self._approach_dir[:] = commanded_motion_m / n
+        else:
+            self._approach_dir[:] = 0.0
+
+    def tick(
+        self,
+        velocity_m_per_s: np.ndarray,
+        force_lp_n: np.ndarray,
+        touching: bool,
+        in_contact: bool,
+        lambda_pos: np.ndarray,
+        contact_stiffness_n_per_m: float,
+    ) -> np.ndarray:
+        """The braking force for this tick. ``touching``: the force is above the onset now;
+        ``in_contact``: a contact within the hold time (the hand may be off the surface again)."""
+        cfg = self.config
+        self.brake_n[:] = 0.0
+        self.speed_bound_m_per_s = math.inf
+        if not cfg.enabled:
+            return self.brake_n
+        if touching:
+            f = math.sqrt(float(force_lp_n @ force_lp_n))
+            self._contact_dir[:] = -force_lp_n / f  # the surface pushes the hand out of it
+            return self.brake_n
+        if in_contact:
+            dirs = (self._contact_dir,)
+        elif self.guarded:
+            # per Cartesian axis of the commanded motion: a row that moves along x and down may
+            # touch in z, where the z speed, not the speed along the row, makes the impact
+            a = self._approach_dir
+            dirs = tuple(np.sign(a[i]) * _AXES[i] for i in range(3) if abs(a[i]) > cfg.axis_share)
+        else:
+            return self.brake_n
+        for u in dirs:
+            if not u.any():
+                continue
+            m = float(u @ lambda_pos @ u)
+            bound = max(
+                cfg.min_speed_m_per_s,
+                touch_speed_limit_m_per_s(cfg.touch_force_n, contact_stiffness_n_per_m, m),
+            )
+            self.speed_bound_m_per_s = min(self.speed_bound_m_per_s, bound)
+            v_u = float(velocity_m_per_s @ u)
+            if v_u > bound:
+                self.brake_n -= (m / cfg.braking_time_s) * (v_u - bound) * u
+        return self.brake_n
+
+
+_AXES = np.eye(3)

@@ -44,7 +44,7 @@ class TaskSpec:
     # the arm touches, for the first-touch speed bound (ISO/TS 15066: F = v sqrt(k m)), measured per
     # backend from first-touch peaks (docs/RESULTS.md); and the effective mass the coach's N/m are
     # meant for (None: no scaling; LIBERO's armature-heavy Panda: scaled to OSC's bandwidth).
-    contact_stiffness_n_per_m: float = 1.7e5
+    contact_stiffness_n_per_m: float = 8.0e4  # MuJoCo, measured (scripts/first_touch.py R2)
     reference_mass_kg: float | None = None
 
     @property

@@ -71,7 +71,7 @@ def _trace_buffers(n: int) -> dict[str, Any]:
         "rot_damping_nms_per_rad": np.zeros((n, 3)),
         "effective_mass_kg": np.zeros((n, 6)),  # diag(Lambda): kg, kg m^2
         "tank_energy_j": np.zeros(n),
-        "speed_bound_m_per_s": np.full(n, np.inf),  # first-touch bound (inf: none)
+        "speed_bound_m_per_s": np.full(n, np.inf),  # approach limiter's bound (inf: none)
         "lead_bound_m": np.zeros((n, 3)),
         "in_contact": np.zeros(n, dtype=bool),
     }
@@ -188,7 +188,7 @@ def run_episode(
                 tr["rot_damping_nms_per_rad"][step] = adaptor.gains.rot_damping_nms_per_rad
                 tr["effective_mass_kg"][step] = adaptor.m_eff
                 tr["tank_energy_j"][step] = adaptor.tank.energy_j
-                tr["speed_bound_m_per_s"][step] = adaptor.target.speed_bound_m_per_s
+                tr["speed_bound_m_per_s"][step] = adaptor.approach.speed_bound_m_per_s
                 tr["lead_bound_m"][step] = adaptor.target.lead_bound_m
                 tr["in_contact"][step] = adaptor.in_contact
             elif base_k is not None:
