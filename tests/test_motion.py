@@ -304,3 +304,45 @@ def test_bandwidth_scale_applies_out_of_contact_only(env):
         ad.tick(s)
     assert ad.touching and ad.in_contact
     np.testing.assert_allclose(ad.k_final, ad._k_filter.value * ad.alpha)
+
+
+def test_eval_takes_the_papers_range_and_records_it(tmp_path):
+    """`--impedance-range 800,1000 --motion-target` reaches the coach and the results' meta."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "compliantvla.cli",
+        "eval",
+        "--tasks",
+        "R1",
+        "--episodes",
+        "1",
+        "--stages",
+        "adaptor",
+        "--max-steps",
+        "40",
+        "--impedance-range",
+        "800,1000",
+        "--motion-target",
+        "--no-plots",
+        "--out",
+        str(out),
+    ]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=300)
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["meta"]["impedance_range_n_per_m"] == [800.0, 1000.0]
+    assert doc["meta"]["adaptor_config"]["motion"]["enabled"] is True
+    log = doc["episodes"][0]["advice_log"]
+    assert log and all(800.0 <= k <= 1000.0 for e in log for k in e["stiffness_n_per_m"])
+    bad = subprocess.run(
+        cmd[:-2] + ["--impedance-range", "5", "--out", str(tmp_path / "x")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr and "expected MIN,MAX" in bad.stderr

@@ -41,6 +41,7 @@ def _protocol(args: argparse.Namespace):
         max_env_steps=args.max_steps,
         frame_every_steps=getattr(args, "frames_every", 0),
         realtime=args.realtime,
+        impedance_range_n_per_m=args.impedance_range,
         adaptor=AdaptorConfig(
             force_limit_n=args.force_limit,
             coach_period_s=args.coach_period,
@@ -57,6 +58,16 @@ def _severities(text: str) -> tuple[float, ...]:
     if not vals or any(v < 0 for v in vals):
         raise argparse.ArgumentTypeError(f"severity must be one or more numbers >= 0, got {text!r}")
     return vals
+
+
+def _impedance_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX in N/m, got {text!r}") from None
+    if not (0 < lo <= hi):
+        raise argparse.ArgumentTypeError(f"need 0 < MIN <= MAX, got {text!r}")
+    return lo, hi
 
 
 def _add_protocol_args(p: argparse.ArgumentParser) -> None:
@@ -140,6 +151,13 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
         "contact force budget (motion.py; off by default, see docs/RESULTS.md)",
     )
     p.add_argument(
+        "--impedance-range",
+        type=_impedance_range,
+        default=None,
+        metavar="MIN,MAX",
+        help="the coach's stiffness range [N/m] for every task instead of the task's, e.g. 400,600",
+    )
+    p.add_argument(
         "--approach-limit",
         action="store_true",
         help="adaptor: brake the approach to the first-touch speed (ISO/TS 15066, F = v sqrt(k m); "
@@ -183,6 +201,7 @@ def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
         # every adaptor knob with its unit in its name (per-task values such as the contact stiffness
         # and reference mass are None here: the task's TaskSpec fills them in)
         "adaptor_config": _protocol(args).adaptor,
+        "impedance_range_n_per_m": getattr(args, "impedance_range", None),  # None: each task's
         "python": platform.python_version(),
         "created_unix_s": time.time(),
     }

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from compliantvla.adaptor import Adaptor, AdaptorConfig
-from compliantvla.coach.base import Coach, CoachInput
+from compliantvla.coach.base import Coach, CoachInput, ImpedanceRange
 from compliantvla.controller import mat_to_quat, quat_log
 from compliantvla.envs.base import Env
 from compliantvla.policies.base import Policy, PolicyError
@@ -50,6 +50,9 @@ class ProtocolConfig:
     realtime: bool = False
     coach_lockstep_s: float = 0.5  # see AdaptorConfig.coach_lockstep_s; unused with realtime
     adaptor: AdaptorConfig = field(default_factory=AdaptorConfig)
+    # (min, max) [N/m]: the coach's impedance range instead of the task's (e.g. the paper's
+    # real-world ranges, R1 800-1000, R2 400-600); None: the task's
+    impedance_range_n_per_m: tuple[float, float] | None = None
 
 
 def _trace_buffers(n: int) -> dict[str, Any]:
@@ -94,6 +97,8 @@ def run_episode(
         raise ValueError(f"unknown stage {stage!r}; expected one of {STAGES}")
     cfg = config or ProtocolConfig()
     task = env.task
+    if cfg.impedance_range_n_per_m is not None:
+        task = replace(task, impedance_range=ImpedanceRange(*cfg.impedance_range_n_per_m))
     max_steps = cfg.max_env_steps or task.max_env_steps
     env_mon = ForceMonitor(cfg.force_limit_n, cfg.consecutive_violations)
     phys_mon = ForceMonitor(cfg.force_limit_n, cfg.consecutive_violations)
