@@ -340,7 +340,7 @@ def test_eval_takes_the_papers_range_and_records_it(tmp_path):
     log = doc["episodes"][0]["advice_log"]
     assert log and all(800.0 <= k <= 1000.0 for e in log for k in e["stiffness_n_per_m"])
     bad = subprocess.run(
-        cmd[:-2] + ["--impedance-range", "5", "--out", str(tmp_path / "x")],
+        [*cmd[:-2], "--impedance-range", "5", "--out", str(tmp_path / "x")],
         capture_output=True,
         text=True,
         timeout=120,
