@@ -12,8 +12,9 @@ from compliantvla.adaptor import Adaptor, AdaptorConfig
 from compliantvla.coach.base import CoachInput, ImpedanceRange
 from compliantvla.coach.rules import RuleCoach
 from compliantvla.coach.runner import CoachRunner
-from compliantvla.controller import FRANKA_TORQUE_LIMIT_NM, orientation_error, rotvec_to_mat
+from compliantvla.controller import orientation_error, rotvec_to_mat
 from compliantvla.envs.mujoco.r2_wipe import WipeBoard
+from compliantvla.evaluation.drill import free_space_drill
 from compliantvla.motion import (
     ApproachConfig,
     ApproachLimiter,
@@ -182,66 +183,17 @@ def env():
     e.close()
 
 
-def _run_rows(env, adaptor, rows, lift_first=True):
-    env.reset(0)
-    s = env.robot_state()
-
-    def make_input():
-        return CoachInput(
-            s.time_s,
-            "drill",
-            s.wrench_base_n.copy(),
-            np.zeros(3),
-            False,
-            np.zeros(3),
-            ImpedanceRange(300, 1500),
-        )
-
-    adaptor.reset(s, make_input)
-    peak, saturated = 0.0, 0
-    limit = np.asarray(FRANKA_TORQUE_LIMIT_NM)
-    for row in rows:
-        s = env.robot_state()
-        adaptor.on_env_step(s.time_s, make_input)
-        adaptor.set_action(s, row)
-        for _ in range(env.ticks_per_step):
-            s = env.robot_state()
-            peak = max(peak, float(np.max(np.abs(s.wrench_base_n[:3]))))
-            tau = adaptor.tick(s)
-            saturated += int(np.any(np.abs(tau) >= limit - 1e-9))
-            env.apply(tau, -1.0)
-            env.tick()
-        env.end_step()
-    return peak, saturated
-
-
-def _drill_rows():
-    """The stand-ins' largest rows (2 cm, 0.1 rad per env step) in free space above the table, each
-    move followed by two rows of rest (a policy stops before it turns back)."""
-    rest = [np.r_[np.zeros(6), -1.0]] * 2
-    rows = [np.array([0, 0, 0.4, 0, 0, 0, -1.0])] * 5 + rest
-    for axis, size, n in [(0, 0.4, 6), (1, 0.4, 6), (2, 0.4, 6), (3, 0.2, 5), (4, 0.2, 5), (5, 0.2, 5)]:
-        for sign in (1.0, -1.0):
-            r = np.zeros(7)
-            r[axis] = size * sign
-            r[6] = -1.0
-            rows += [r] * n + rest
-    return rows + rest * 5
-
-
 def test_free_space_drill_reads_no_force_and_stays_stable(env):
-    """Issue 10's drill on our MuJoCo arm: |F| < 2 N, no torque saturation, nothing non-finite. The
-    wrist sensor carries the hand (0.8 kg), so what it reads in free space is the hand's inertia:
-    with the motion target's ramp 1.4 N; the landed per-step target jump reads 5-8 N (measured)."""
-    cfg = AdaptorConfig(motion=MotionConfig(enabled=True))
-    ad = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), cfg.for_task(env.task))
-    peak, saturated = _run_rows(env, ad, _drill_rows())
-    assert peak < 2.0, f"free-space wrench {peak:.2f} N"
-    assert saturated == 0 and ad.controller.nonfinite_events == 0
-    landed = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), AdaptorConfig().for_task(env.task))
-    peak_landed, saturated_landed = _run_rows(env, landed, _drill_rows())
-    assert saturated_landed == 0 and landed.controller.nonfinite_events == 0
-    assert peak_landed > peak  # the ramp is what keeps the hand's inertial load small
+    """Issue 10's drill on our MuJoCo arm (evaluation/drill.py): |F| < 2 N, no torque saturation,
+    nothing non-finite. The wrist sensor carries the hand (0.8 kg): what it reads in free space is
+    the hand's inertia: 1.4 N with the motion target's ramp, 5-8 N with the per-step target jump of
+    the default target (measured), which is why the default is held to a looser bound here."""
+    ramp = free_space_drill(env, AdaptorConfig(motion=MotionConfig(enabled=True)))
+    assert ramp.travel_m > 0.05 and ramp.peak_force_n < 2.0, ramp
+    assert ramp.saturated_ticks == 0 and ramp.nonfinite_events == 0
+    step = free_space_drill(env, AdaptorConfig())
+    assert step.saturated_ticks == 0 and step.nonfinite_events == 0
+    assert ramp.peak_force_n < step.peak_force_n < 10.0, step
 
 
 def test_pressing_into_the_table_stays_inside_the_force_budget(env):
