@@ -296,3 +296,17 @@ def test_stand_in_clean_baseline_success_rate(task_id) -> None:
     finally:
         env.close()
     assert outcomes.count("success") >= 8, outcomes
+
+
+@pytest.mark.slow
+def test_free_space_drill_translations(t4_env) -> None:
+    """Issue 10's drill, translations (2 cm per env step each way along x, y, z): the wrist reads
+    < 2.5 N of hand inertia (measured 2.3 N default, 1.4 N motion target) and the torques stay
+    inside the limits but for a few ticks (measured 10). The rotation rows (0.1 rad per step)
+    saturate the 12 Nm wrist joints for ~360 ticks: robosuite's armature (0.7-1.25 kg m^2 on
+    joints 5-7) needs ~40 Nm to turn 2 rad/s in 50 ms (docs/RESULTS.md)."""
+    from compliantvla.evaluation.drill import drill_rows, free_space_drill
+
+    r = free_space_drill(t4_env, AdaptorConfig(), rows=drill_rows(rotations=False))
+    assert r.travel_m > 0.05 and r.peak_force_n < 2.5, r
+    assert r.saturated_ticks <= 20 and r.nonfinite_events == 0, r

@@ -218,3 +218,18 @@ def test_adaptor_episode_does_not_depend_on_earlier_episodes(t2):
     for seed in range(3):
         episode(seed)
     assert episode(3) == first
+
+
+@pytest.mark.slow
+def test_free_space_drill_is_stable(t1):
+    """Issue 10's drill (2 cm / 0.1 rad per env step, nothing touched) with the default adaptor and
+    with the motion target: the contact wrench reads nothing, no torque saturates (measured: 0 N,
+    0 ticks; the arm travels ~8 cm)."""
+    from compliantvla.adaptor import AdaptorConfig
+    from compliantvla.evaluation.drill import free_space_drill
+    from compliantvla.motion import MotionConfig
+
+    for cfg in (AdaptorConfig(), AdaptorConfig(motion=MotionConfig(enabled=True))):
+        r = free_space_drill(t1, cfg)
+        assert r.travel_m > 0.05 and r.peak_force_n < 2.0, r
+        assert r.saturated_ticks == 0 and r.nonfinite_events == 0, r

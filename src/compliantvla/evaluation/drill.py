@@ -28,10 +28,16 @@ class DrillResult:
     travel_m: float  # how far the TCP went from its start (the drill did move)
 
 
-def drill_rows(up_rows: int = 5) -> list[np.ndarray]:
+def drill_rows(translations: bool = True, rotations: bool = True) -> list[np.ndarray]:
+    """The drill's action rows (module docstring)."""
     rest = [np.r_[np.zeros(6), -1.0]] * 2
-    rows = [np.array([0, 0, 0.4, 0, 0, 0, -1.0])] * up_rows + rest
-    for axis, size, n in [(0, 0.4, 6), (1, 0.4, 6), (2, 0.4, 6), (3, 0.2, 5), (4, 0.2, 5), (5, 0.2, 5)]:
+    rows = [np.array([0, 0, 0.4, 0, 0, 0, -1.0])] * 5 + rest
+    moves = [(0, 0.4, 6), (1, 0.4, 6), (2, 0.4, 6)] * translations + [
+        (3, 0.2, 5),
+        (4, 0.2, 5),
+        (5, 0.2, 5),
+    ] * rotations
+    for axis, size, n in moves:
         for sign in (1.0, -1.0):
             r = np.zeros(7)
             r[axis] = size * sign
@@ -41,9 +47,10 @@ def drill_rows(up_rows: int = 5) -> list[np.ndarray]:
 
 
 def free_space_drill(
-    env, config: AdaptorConfig | None = None, seed: int = 0, up_rows: int = 5
+    env, config: AdaptorConfig | None = None, seed: int = 0, rows: list[np.ndarray] | None = None
 ) -> DrillResult:
-    """Run the drill on ``env`` (reset to ``seed``) with the offline rules coach."""
+    """Run the drill (``rows``: default ``drill_rows()``) on ``env``, reset to ``seed``, with the
+    offline rules coach."""
     env.reset(seed)
     task = env.task
     cfg = (config or AdaptorConfig()).for_task(task)
@@ -67,7 +74,7 @@ def free_space_drill(
     adaptor.reset(s, make_input)
     limit = np.asarray(FRANKA_TORQUE_LIMIT_NM)
     peak, saturated, travel = 0.0, 0, 0.0
-    for row in drill_rows(up_rows):
+    for row in drill_rows() if rows is None else rows:
         s = env.robot_state()
         adaptor.on_env_step(s.time_s, make_input)
         adaptor.set_action(s, row)
