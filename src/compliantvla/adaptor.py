@@ -16,16 +16,18 @@ Gain pipeline per tick (SPEC.md section 2)::
     alpha    = alpha_force(F)                          (drops at once, recovers with ~50 ms)
     K_final  = tank_guard(K_filt * alpha)              (held where the tank cannot pay)
     D_final  = 2 zeta sqrt(K_final M_eff),  M_eff = diag(Lambda)[:3], zeta = 0.7
-    K_o      = 0.15 K_final,  D_o = 2 * 0.707 sqrt(K_o I_o),  I_o = diag(Lambda)[3:], D_o dt / I_o <= 0.5
+    K_o      = 0.15 K_final,  D_o = 2 * 0.707 sqrt(K_o)  (SPEC's unit inertia; the inertia-aware
+               modes "unit_capped" / "lambda" measured worse on ManiSkill T1, docs/RESULTS.md)
 
 Gain decreases pass the filter at once (``fast_gain_decrease``; the safe direction), increases go
 through the filter and the tank. With ``reference_mass_kg`` (the task's, e.g. LIBERO), K_final is
 scaled by M_eff / m_ref per axis so free motion keeps the baseline controller's bandwidth.
 
-The Cartesian target is ``motion.EquilibriumTarget``: the rows' deltas integrated with a bounded
-lead, ramped within the env step with feed-forward velocity, the lead clipped to a force budget in
-contact and the speed bounded before a first touch (see motion.py). ``MotionConfig(enabled=False)``
-restores the per-step target "measured pose + row".
+The Cartesian target is "measured pose + row" per env step (the OSC convention) by default; with
+``MotionConfig(enabled=True)`` it is ``motion.EquilibriumTarget``: the rows' deltas integrated with
+a bounded lead, ramped within the env step, the lead clipped to a force budget in contact. With
+``ApproachConfig(enabled=True)`` the ``motion.ApproachLimiter`` brakes the TCP to the ISO/TS 15066
+first-touch speed where a touch is expected. Both opt-in (measured, docs/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -100,6 +102,14 @@ class AdaptorConfig:
     contact_onset_force_n: float = 5.0
     contact_hold_s: float = 0.5
     approach: ApproachConfig = field(default_factory=ApproachConfig)
+
+    def __post_init__(self) -> None:
+        if self.orientation_damping not in ORIENTATION_DAMPING_MODES:
+            raise ValueError(
+                f"orientation_damping must be one of {ORIENTATION_DAMPING_MODES}, got {self.orientation_damping!r}"
+            )
+        if self.max_stiffness_scale < 1.0:
+            raise ValueError(f"max_stiffness_scale must be >= 1, got {self.max_stiffness_scale}")
 
     def for_task(self, task) -> AdaptorConfig:
         """This config with the task's rates and motion model filled in where it leaves them open."""
@@ -323,8 +333,6 @@ class Adaptor:
         g.rot_stiffness_nm_per_rad = np.clip(
             k_o, cfg.limits.rot_stiffness_min_nm_per_rad, cfg.limits.rot_stiffness_max_nm_per_rad * rot_scale
         )
-        if cfg.orientation_damping not in ORIENTATION_DAMPING_MODES:
-            raise ValueError(f"orientation_damping must be one of {ORIENTATION_DAMPING_MODES}")
         if cfg.orientation_damping == "lambda":
             g.rot_damping_nms_per_rad = imp.orientation_damping_from_inertia(
                 g.rot_stiffness_nm_per_rad,
