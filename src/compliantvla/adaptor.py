@@ -106,7 +106,8 @@ class AdaptorConfig:
     def __post_init__(self) -> None:
         if self.orientation_damping not in ORIENTATION_DAMPING_MODES:
             raise ValueError(
-                f"orientation_damping must be one of {ORIENTATION_DAMPING_MODES}, got {self.orientation_damping!r}"
+                f"orientation_damping must be one of {ORIENTATION_DAMPING_MODES}, "
+                f"got {self.orientation_damping!r}"
             )
         if self.max_stiffness_scale < 1.0:
             raise ValueError(f"max_stiffness_scale must be >= 1, got {self.max_stiffness_scale}")

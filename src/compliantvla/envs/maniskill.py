@@ -96,8 +96,9 @@ def _spec(task_id: str, instruction: str, steps: int, notes: str, lo: float, hi:
         benchmark="maniskill",
         notes=notes,
         motion_axis_role="free",
-        # PhysX contacts are rigid: first touches measured ~1.7e6 N/m (T1 descent: 394 N at 0.11 m/s, 8 kg)
-        contact_stiffness_n_per_m=1.7e6,
+        # PhysX: scripts/first_touch.py T1 adaptor 0-3 0 found one first touch (289 N at 42 cm/s,
+        # m_eff 1.9 kg): k = F^2 / (v^2 m) = 2.5e5 N/m; one sample, see docs/RESULTS.md
+        contact_stiffness_n_per_m=2.5e5,
     )
 
 
