@@ -170,7 +170,11 @@ def test_t4_stand_in_opens_the_drawer_in_both_stages(t4_env) -> None:
         assert np.all(np.isfinite(trace["wrench_n"]))
         if stage == "adaptor":
             assert record["coach"] != "none" and record["controller_nonfinite_events"] == 0
-            assert trace["stiffness_n_per_m"].max() <= 1500.0 + 1e-6  # the task's range
+            assert trace["coach_stiffness_n_per_m"].max() <= 1500.0 + 1e-6  # the task's range
+            # applied K: scaled to OSC's bandwidth (M_eff / 10 kg, <= 5x) out of contact only
+            k, contact = trace["stiffness_n_per_m"], trace["in_contact"]
+            assert k.max() <= 5 * 1500.0 + 1e-6 and k.max() > 1500.0
+            assert contact.any() and k[contact].max() <= 1500.0 + 1e-6
 
 
 def test_adaptor_stage_writes_torques_directly(t4_env) -> None:
@@ -279,11 +283,17 @@ def test_openpi_observation_parity_with_openpis_own_libero_example(tmp_path) -> 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task_id", ["T3", "T5", "T6", "T7", "T8"])
-def test_stand_in_clean_baseline_success_rate(task_id) -> None:
-    """The issue's bar: each clean stand-in solves >= 80 % of init states 0-9 in one stage (here
-    baseline, LIBERO's own OSC; measured 10, 10, 8, 10, 10 of 10). T4: both stages, above."""
+@pytest.mark.parametrize(
+    ("task_id", "stage"),
+    [("T3", "baseline"), ("T5", "baseline"), ("T6", "adaptor"), ("T7", "baseline"), ("T8", "baseline")],
+)
+def test_stand_in_clean_success_rate(task_id, stage) -> None:
+    """Issue 3's bar: each clean stand-in solves >= 80 % of init states 0-9 in one stage (baseline,
+    LIBERO's own OSC: measured 10, 10, -, 10, 10 of 10). T6 in the adaptor stage: 10/10 since the
+    bandwidth scale (its baseline: 7/10 on this machine, seeds 0, 1, 9 time out, the same with the
+    code before issue 10; 8/10 when issue 3 measured it). T4: both stages, above."""
     pytest.importorskip("libero.libero")
+    from compliantvla.coach.factory import build_coach
     from compliantvla.envs.libero import LiberoEnv
     from compliantvla.evaluation.protocol import run_episode
     from compliantvla.policies.scripted.registry import stand_in
@@ -291,7 +301,14 @@ def test_stand_in_clean_baseline_success_rate(task_id) -> None:
     env = LiberoEnv(task_id, render=False)
     try:
         outcomes = [
-            run_episode(env, stand_in(task_id, 0.0), "baseline", s, None)[0]["outcome"] for s in range(10)
+            run_episode(
+                env,
+                stand_in(task_id, 0.0),
+                stage,
+                s,
+                build_coach("offline", task_id, s) if stage == "adaptor" else None,
+            )[0]["outcome"]
+            for s in range(10)
         ]
     finally:
         env.close()
