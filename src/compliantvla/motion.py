@@ -1,4 +1,7 @@
-"""The motion the compliance rides on: an equilibrium target that integrates the VLA's deltas.
+"""The motion the compliance rides on: an equilibrium target and an impact-aware approach.
+
+Both are opt-in (``AdaptorConfig.motion``, ``AdaptorConfig.approach``; ``--motion-target``,
+``--approach-limit``): measured in docs/RESULTS.md, where they help and where they do not.
 
 A VLA's rows are displacements relative to the current TCP pose, made for a stiff tracker (OSC,
 ``pd_ee_delta_pose``) that covers most of a row within one env step. A compliant arm covers less,
@@ -11,11 +14,11 @@ small temporaries):
   where the previous goal was (``goal + delta``), not from the measured pose; the goal's distance
   from the measured pose (the lead) is clipped per axis, so a lagging arm still arrives and a
   blocked one is never pulled harder than the lead allows. serl clips the same error at 1 cm.
-- **A ramp with feed-forward velocity.** Within the env step the tick target moves from where it is
-  toward the goal at the row's own speed (``|goal - target| / step period``), and the damper acts
-  on the velocity error ``v_d - v``, so it does not fight commanded motion.
-- **A force budget in contact.** Once contact is established (the low-passed wrist force above
-  ``onset_force_n``, held for ``contact_hold_s``), the lead on each axis is clipped to
+- **A ramp** (and optionally feed-forward velocity). Within the env step the tick target moves from
+  where it is toward the goal at the row's own speed (``|goal - target| / step period``); with
+  ``feedforward`` the damper acts on the velocity error ``v_d - v``.
+- **A force budget in contact.** While in contact (the adaptor's: the low-passed wrist force above
+  ``AdaptorConfig.contact_onset_force_n``, held for ``contact_hold_s``), the lead on each axis is clipped to
   ``contact_force_budget_n / K_i``: the spring can never press harder than the budget, whatever the
   policy commands, and this acts at the tick, before any coach reply.
 - **An impact-aware approach** (``ApproachLimiter``, independent of the target). A first touch
@@ -30,7 +33,8 @@ small temporaries):
   is silent, or the policy's commanded speed is slow, as a VLA's is near objects). While the hand
   touches, nothing is braked: no impact can happen where contact already is.
 
-Orientation follows the same integration and ramp, with the lead clipped to ``lead_rot_rad``.
+Orientation follows the same ramp, re-based on the measured orientation at each row (integrated
+only with ``integrate_rotation``), with the lead clipped to ``lead_rot_rad``.
 """
 
 from __future__ import annotations
@@ -45,8 +49,8 @@ from compliantvla.controller import orientation_error, rotvec_to_mat
 
 @dataclass(frozen=True)
 class MotionConfig:
-    """Knobs of the equilibrium target, with units. ``enabled=False`` is the landed behaviour
-    (target = measured pose + row, no ramp, no feed-forward, no bounds)."""
+    """Knobs of the equilibrium target, with units. ``AdaptorConfig`` holds it disabled by default:
+    the target is then "measured pose + row" per env step (the OSC convention)."""
 
     enabled: bool = True
     lead_free_m: float = 0.02  # largest |goal - x| per axis without contact
