@@ -298,3 +298,49 @@ def test_eval_takes_the_papers_range_and_records_it(tmp_path):
         timeout=120,
     )
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and "expected MIN,MAX" in bad.stderr
+
+
+def test_measurement_scripts_run(tmp_path):
+    """The README's scripts/strict_table.py and scripts/first_touch.py, on one real episode each."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "run"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "compliantvla.cli",
+            "eval",
+            "--tasks",
+            "R2",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "120",
+            "--no-plots",
+            "--out",
+            str(out),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    table = subprocess.run(
+        [sys.executable, str(root / "scripts/strict_table.py"), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert table.returncode == 0, table.stderr
+    assert "| R2 | 1 | adaptor | 1 |" in table.stdout and "1 kHz trips" in table.stdout
+    touch = subprocess.run(
+        [sys.executable, str(root / "scripts/first_touch.py"), "R2", "adaptor", "3-3", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert touch.returncode == 0, touch.stdout + touch.stderr
+    assert "k_contact" in touch.stdout
