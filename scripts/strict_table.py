@@ -28,11 +28,10 @@ def _load(paths: list[str]) -> dict[tuple, dict]:
             sys.exit(f"strict_table: no results.json under {p}")
         for f in files:
             doc = json.loads(f.read_text())
-            sev_meta = doc["meta"].get("severity")
             for r in doc["episodes"]:
-                sev = r.get("severity", sev_meta if not isinstance(sev_meta, list) else None)
-                if sev is None:  # a sweep's per-severity file names it in its folder
-                    sev = float(f.parent.name.split("_")[-1])
+                sev = r.get("severity", doc["meta"].get("severity"))  # eval writes it per episode
+                if not isinstance(sev, (int, float)):
+                    sys.exit(f"strict_table: {f}: an episode without a severity")
                 episodes[(r["task"], float(sev), r["stage"], r["seed"])] = r
     return episodes
 

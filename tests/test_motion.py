@@ -152,9 +152,9 @@ def test_orientation_damping_cap_and_bandwidth_scaling():
     d = imp.orientation_damping_from_inertia(np.array([200.0, 5000.0]), np.array([1.0, 0.013]), 0.001)
     assert d[0] == pytest.approx(2 * 0.707 * math.sqrt(200.0))  # below the cap: critical damping
     assert d[1] * 0.001 / 0.013 == pytest.approx(0.5)  # 2 * 0.707 sqrt(65) = 11.4 -> capped at 6.5
-    k = imp.stiffness_for_bandwidth(np.array([1500.0] * 3), np.array([47.0, 5.0, 500.0]), 10.0, 20.0)
+    k = np.array([1500.0] * 3) * imp.bandwidth_scale(np.array([47.0, 5.0, 500.0]), 10.0, 20.0)
     assert np.allclose(k, [1500 * 4.7, 1500.0, 1500 * 20])
-    assert np.allclose(imp.stiffness_for_bandwidth(np.ones(3), np.full(3, 50.0), None), 1.0)
+    assert imp.bandwidth_scale(np.full(3, 50.0), None) is None  # unscaled: K as advised
 
 
 def test_coach_queries_every_ten_env_steps_with_float_time():

@@ -79,7 +79,7 @@ class AdaptorConfig:
     coach_lockstep_s: float = 0.0
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     # off by default: measured, it helps R1/R2 and hurts the closed-loop LIBERO/ManiSkill stand-ins
-    motion: MotionConfig = field(default_factory=lambda: MotionConfig(enabled=False))
+    motion: MotionConfig = field(default_factory=MotionConfig)
     control_period_s: float = 0.05  # env step period (the ramp spans one step)
     fast_gain_decrease: bool = True
     # "unit_capped": SPEC's 2 * 0.707 sqrt(K_o) (unit inertia), capped at max_ratio I_o / dt with
@@ -282,6 +282,16 @@ class Adaptor:
         return out
 
     @property
+    def coach_stiffness_n_per_m(self) -> np.ndarray:
+        """The coach's advice as applied: clamped to the hardware range."""
+        return self._k_coach
+
+    @property
+    def filtered_stiffness_n_per_m(self) -> np.ndarray:
+        """After the gain filter, before alpha, the bandwidth scale and the tank."""
+        return self._k_filter.value
+
+    @property
     def phase(self) -> Phase | None:
         return None if self.advice is None else self.advice.phase
 
@@ -318,7 +328,8 @@ class Adaptor:
             self._last_contact_s = state.time_s
         self.in_contact = state.time_s - self._last_contact_s <= cfg.contact_hold_s
         ref_mass = None if (self.in_contact and not cfg.scale_in_contact) else cfg.reference_mass_kg
-        k_scaled = imp.stiffness_for_bandwidth(k_filt, m_eff[:3], ref_mass, cfg.max_stiffness_scale)
+        scale = imp.bandwidth_scale(m_eff[:3], ref_mass, cfg.max_stiffness_scale)
+        k_scaled = k_filt if scale is None else k_filt * scale
         k_prop = np.maximum(k_scaled * self.alpha, cfg.limits.stiffness_min_n_per_m)
         if cfg.energy_tank:
             k_prop = self.tank.guard(self.controller.last_error[:3], self.k_final, k_prop)
@@ -330,9 +341,9 @@ class Adaptor:
         # the rotational clamp scales with the translational one (bandwidth, not hardware, on a sim
         # arm whose inertia is scaled)
         k_o = imp.orientation_stiffness(k_prop, cfg.orientation_ratio)
-        rot_scale = k_scaled / np.maximum(k_filt, 1e-9)
+        rot_max = cfg.limits.rot_stiffness_max_nm_per_rad
         g.rot_stiffness_nm_per_rad = np.clip(
-            k_o, cfg.limits.rot_stiffness_min_nm_per_rad, cfg.limits.rot_stiffness_max_nm_per_rad * rot_scale
+            k_o, cfg.limits.rot_stiffness_min_nm_per_rad, rot_max if scale is None else rot_max * scale
         )
         if cfg.orientation_damping == "lambda":
             g.rot_damping_nms_per_rad = imp.orientation_damping_from_inertia(
@@ -344,14 +355,10 @@ class Adaptor:
         else:
             g.rot_damping_nms_per_rad = imp.orientation_damping(g.rot_stiffness_nm_per_rad)
             if cfg.orientation_damping == "unit_capped":
-                np.minimum(
-                    g.rot_damping_nms_per_rad,
-                    cfg.orientation_damping_max_ratio * np.maximum(m_eff[3:], 1e-6) / cfg.physics_period_s,
-                    out=g.rot_damping_nms_per_rad,
+                cap = imp.rotational_damping_cap(
+                    m_eff[3:], cfg.physics_period_s, cfg.orientation_damping_max_ratio
                 )
-        # A point contact meets the translational inertia with the wrist free to turn:
-        # (J_p M^-1 J_p^T)^-1, not the position block of the 6x6 Lambda (which holds rotation).
-        lam_pos = np.linalg.inv(state.jac_base[:3] @ self.controller._minv_jt[:, :3] + 1e-6 * np.eye(3))
+                np.minimum(g.rot_damping_nms_per_rad, cap, out=g.rot_damping_nms_per_rad)
         twist = None
         if cfg.motion.enabled:
             tgt = self.target
@@ -370,7 +377,7 @@ class Adaptor:
                 self._force_lp,
                 self.touching,
                 self.in_contact,
-                lam_pos,
+                self.controller.translational_inertia(state),
                 cfg.contact_stiffness_n_per_m or 0.0,
             )
             if brake.any():

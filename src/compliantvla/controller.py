@@ -160,6 +160,7 @@ class ImpedanceController:
         self.q_nominal = np.zeros(n_joints)
         self._tau_prev = np.zeros(n_joints)
         self._wrench = np.zeros(6)
+        self._verr = np.zeros(6)
         self._eye = np.eye(n_joints)
         self.nonfinite_events = 0
         self.last_error = np.zeros(6)
@@ -182,6 +183,11 @@ class ImpedanceController:
         self._minv_jt = np.linalg.solve(state.mass_matrix, jac.T)
         self.last_lambda = np.linalg.inv(jac @ self._minv_jt + 1e-6 * np.eye(6))
         return np.diag(self.last_lambda)
+
+    def translational_inertia(self, state: RobotState) -> np.ndarray:
+        """(J_p M^-1 J_p^T)^-1 (3, 3): the inertia a point contact meets with the wrist free to turn
+        (not the position block of the 6x6 Lambda, which holds the rotation). After ``prepare``."""
+        return np.linalg.inv(state.jac_base[:3] @ self._minv_jt[:, :3] + 1e-6 * np.eye(3))
 
     def effective_mass(self, state: RobotState) -> np.ndarray:
         """Diagonal of Lambda (6,), the M_eff for critical damping."""
@@ -214,7 +220,11 @@ class ImpedanceController:
         jac = state.jac_base
         twist = jac @ state.dq_rad_per_s
         self.last_twist = twist
-        verr = -twist if target_twist is None else target_twist - twist
+        verr = self._verr  # v_d - v, in place (no allocation in the tick)
+        if target_twist is None:
+            np.negative(twist, out=verr)
+        else:
+            np.subtract(target_twist, twist, out=verr)
         w = self._wrench
         w[:3] = gains.stiffness_n_per_m * e[:3] + gains.damping_ns_per_m * verr[:3]
         w[3:] = gains.rot_stiffness_nm_per_rad * e[3:] + gains.rot_damping_nms_per_rad * verr[3:]

@@ -79,6 +79,16 @@ def orientation_damping(stiffness_nm_per_rad: np.ndarray, zeta: float = ORIENTAT
     return critical_damping(stiffness_nm_per_rad, 1.0, zeta)
 
 
+def rotational_damping_cap(inertia_kg_m2: np.ndarray, period_s: float, max_ratio: float = 0.5) -> np.ndarray:
+    """The largest explicit rotational damping with D dt / I <= ``max_ratio`` [Nm s/rad].
+
+    An explicit damper at period dt is stable on an inertia I only while D dt / I < 2; the Panda's
+    wrist about the tool axis is ~0.013 kg m^2, so the unit-inertia D_o (2 * 0.707 * sqrt(K_o), ~20
+    Nm s/rad at K_o = 200) gives D dt / I ~ 1.5 at 1 kHz. ``max_ratio`` 0.5 keeps a margin of 4.
+    """
+    return max_ratio * np.maximum(np.asarray(inertia_kg_m2, dtype=np.float64), 1e-6) / period_s
+
+
 def orientation_damping_from_inertia(
     stiffness_nm_per_rad: np.ndarray,
     inertia_kg_m2: np.ndarray,
@@ -86,35 +96,25 @@ def orientation_damping_from_inertia(
     zeta: float = ORIENTATION_ZETA,
     max_ratio: float = 0.5,
 ) -> np.ndarray:
-    """D_o = 2 zeta sqrt(K_o I) with I the rotational diagonal of Lambda, capped at ``max_ratio I / dt``.
-
-    An explicit damper at period dt is stable on an inertia I only while D dt / I < 2; the Panda's
-    wrist about the tool axis is ~0.013 kg m^2, so the unit-inertia D_o (2 * 0.707 * sqrt(K_o), ~20
-    Nm s/rad at K_o = 200) gives D dt / I ~ 1.5 at 1 kHz. The cap keeps a margin of 4.
-    """
+    """D_o = 2 zeta sqrt(K_o I), I the rotational diagonal of Lambda, capped (``rotational_damping_cap``)."""
     inertia = np.maximum(np.asarray(inertia_kg_m2, dtype=np.float64), 1e-6)
     d = critical_damping(stiffness_nm_per_rad, inertia, zeta)
-    return np.minimum(d, max_ratio * inertia / period_s)
+    return np.minimum(d, rotational_damping_cap(inertia, period_s, max_ratio))
 
 
-def stiffness_for_bandwidth(
-    stiffness_n_per_m: np.ndarray,
-    mass_kg: np.ndarray,
-    reference_mass_kg: float | None,
-    max_scale: float = 20.0,
-) -> np.ndarray:
-    """K scaled by M_eff / m_ref per axis (at least 1, at most ``max_scale``); None: unscaled.
+def bandwidth_scale(
+    mass_kg: np.ndarray, reference_mass_kg: float | None, max_scale: float = 20.0
+) -> np.ndarray | None:
+    """Per-axis stiffness scale M_eff / m_ref (at least 1, at most ``max_scale``); None: no scaling.
 
     The coach's N/m are meant for an arm whose effective mass is ``reference_mass_kg``; on an arm
     with more (LIBERO's Panda carries joint armature: ~47/15/23 kg) the same K gives a lower natural
     frequency sqrt(K / M). Scaling K by the mass ratio keeps the bandwidth, the "impedance range
     scaled to match the hardware" of the paper.
     """
-    k = np.asarray(stiffness_n_per_m, dtype=np.float64)
     if reference_mass_kg is None:
-        return k
-    scale = np.clip(np.asarray(mass_kg, dtype=np.float64) / reference_mass_kg, 1.0, max_scale)
-    return k * scale
+        return None
+    return np.clip(np.asarray(mass_kg, dtype=np.float64) / reference_mass_kg, 1.0, max_scale)
 
 
 def operational_space_inertia(jac: np.ndarray, mass_matrix: np.ndarray, eps: float = 1e-6) -> np.ndarray:

@@ -49,10 +49,10 @@ from compliantvla.controller import orientation_error, rotvec_to_mat
 
 @dataclass(frozen=True)
 class MotionConfig:
-    """Knobs of the equilibrium target, with units. ``AdaptorConfig`` holds it disabled by default:
-    the target is then "measured pose + row" per env step (the OSC convention)."""
+    """Knobs of the equilibrium target, with units. Disabled by default: the target is then
+    "measured pose + row" per env step (the OSC convention)."""
 
-    enabled: bool = True
+    enabled: bool = False
     lead_free_m: float = 0.02  # largest |goal - x| per axis without contact
     lead_rot_rad: float = 0.1  # largest rotation between the orientation goal and the TCP
     contact_force_budget_n: float = 20.0  # K_i |lead_i| <= budget while in contact
@@ -200,7 +200,7 @@ class ApproachLimiter:
     """Brakes the TCP along the direction a touch is expected to the ISO/TS 15066 touch speed.
 
     ``set_row`` (env-step rate) says whether the arm may be about to touch something and along
-    which direction; ``tick`` (physics rate) returns the braking force [N] (base frame) to add to
+    which directions; ``tick`` (physics rate) returns the braking force [N] (base frame) to add to
     the Cartesian wrench, zero while the hand touches or nothing is expected.
     """
 
@@ -208,29 +208,30 @@ class ApproachLimiter:
         self.config = config
         self.speed_bound_m_per_s = math.inf
         self.brake_n = np.zeros(3)
-        self._approach_dir = np.zeros(3)  # unit commanded motion while guarded, else 0
+        # unit directions braked while guarded: per Cartesian axis of the commanded motion (a row
+        # along x and down may touch in z, where the z speed, not the speed along the row, makes
+        # the impact); fixed for the row, so chosen at the env step, not in the tick
+        self._approach_dirs: list[np.ndarray] = []
         self._contact_dir = np.zeros(3)  # unit vector into the last contact
         self.guarded = False
 
     def reset(self) -> None:
         self.speed_bound_m_per_s = math.inf
         self.brake_n[:] = 0.0
-        self._approach_dir[:] = 0.0
+        self._approach_dirs = []
         self._contact_dir[:] = 0.0
         self.guarded = False
 
     def set_row(self, commanded_motion_m: np.ndarray, step_period_s: float, guarded: bool) -> None:
         """``guarded``: the caller's judgement (coach phase Approaching, coach silent); a slow
         commanded speed adds to it here."""
+        cfg = self.config
         n = float(np.linalg.norm(commanded_motion_m))
-        speed = n / step_period_s
-        self.guarded = (
-            self.config.enabled and n > 1e-6 and (guarded or speed < self.config.slow_command_m_per_s)
-        )
-        if self.guarded:
-            self._approach_dir[:] = commanded_motion_m / n
-        else:
-            self._approach_dir[:] = 0.0
+        self.guarded = cfg.enabled and n > 1e-6 and (guarded or n / step_period_s < cfg.slow_command_m_per_s)
+        share = commanded_motion_m / n if self.guarded else np.zeros(3)
+        self._approach_dirs = [
+            np.sign(share[i]) * _AXES[i] for i in range(3) if abs(share[i]) > cfg.axis_share
+        ]
 
     def tick(
         self,
@@ -253,18 +254,13 @@ class ApproachLimiter:
             self._contact_dir[:] = -force_lp_n / f  # the surface pushes the hand out of it
             return self.brake_n
         if in_contact:
-            dirs = (self._contact_dir,)
+            dirs = [self._contact_dir] if self._contact_dir.any() else []
         elif self.guarded:
-            # per Cartesian axis of the commanded motion: a row that moves along x and down may
-            # touch in z, where the z speed, not the speed along the row, makes the impact
-            a = self._approach_dir
-            dirs = tuple(np.sign(a[i]) * _AXES[i] for i in range(3) if abs(a[i]) > cfg.axis_share)
+            dirs = self._approach_dirs
         else:
             return self.brake_n
         for u in dirs:
-            if not u.any():
-                continue
-            m = float(u @ lambda_pos @ u)
+            m = directional_mass_kg(lambda_pos, u)
             bound = max(
                 cfg.min_speed_m_per_s,
                 touch_speed_limit_m_per_s(cfg.touch_force_n, contact_stiffness_n_per_m, m),

@@ -40,7 +40,7 @@ class TaskSpec:
     # wiping strokes: lower K along it) or "transmit" (the motion itself must push, e.g. a heavy
     # box: keep K along it high and let alpha_force bound the force).
     motion_axis_role: str = "free"
-    # The adaptor's motion model (motion.py, impedance.stiffness_for_bandwidth): the stiffness of what
+    # The adaptor's motion model (motion.py, impedance.bandwidth_scale): the stiffness of what
     # the arm touches, for the first-touch speed bound (ISO/TS 15066: F = v sqrt(k m)), measured per
     # backend from first-touch peaks (docs/RESULTS.md); and the effective mass the coach's N/m are
     # meant for (None: no scaling; LIBERO's armature-heavy Panda: scaled to OSC's bandwidth).

@@ -187,8 +187,8 @@ def run_episode(
                 tr["alpha"][step] = adaptor.alpha
                 tr["target_pos_m"][step] = adaptor.target_pos_base_m
                 tr["phase"][step] = adaptor.phase.value if adaptor.phase else ""
-                tr["coach_stiffness_n_per_m"][step] = adaptor._k_coach
-                tr["filtered_stiffness_n_per_m"][step] = adaptor._k_filter.value
+                tr["coach_stiffness_n_per_m"][step] = adaptor.coach_stiffness_n_per_m
+                tr["filtered_stiffness_n_per_m"][step] = adaptor.filtered_stiffness_n_per_m
                 tr["rot_stiffness_nm_per_rad"][step] = adaptor.gains.rot_stiffness_nm_per_rad
                 tr["rot_damping_nms_per_rad"][step] = adaptor.gains.rot_damping_nms_per_rad
                 tr["effective_mass_kg"][step] = adaptor.m_eff
