@@ -175,6 +175,7 @@ class Adaptor:
         self.approach = ApproachLimiter(cfg.approach)
         self.touching = False
         self._brake_wrench = np.zeros(6)
+        self._guarded_target = np.zeros(3)
         self._target_twist = np.zeros(6)
         self.m_eff = np.ones(6)
         self.in_contact = False
@@ -291,6 +292,19 @@ class Adaptor:
         """After the gain filter, before alpha, the bandwidth scale and the tank."""
         return self._k_filter.value
 
+    def proximity_directions(self, state: RobotState) -> np.ndarray | None:
+        """Where the approach limiter wants proximity readings now: (k, 3) unit directions in the
+        base frame, or None.
+
+        The owner of the sensor (the protocol loop, a robot's camera thread) reads the gap along
+        each and hands them back with ``set_proximity``; the tick never waits for a reading.
+        """
+        return self.approach.proximity_directions(state.jac_base[:3] @ state.dq_rad_per_s, state.time_s)
+
+    def set_proximity(self, gaps_m: np.ndarray, directions: np.ndarray, time_s: float) -> None:
+        """Proximity readings: gaps [m] to the next surface along unit ``directions`` (k, 3), base frame."""
+        self.approach.set_proximity(gaps_m, directions, time_s)
+
     @property
     def phase(self) -> Phase | None:
         return None if self.advice is None else self.advice.phase
@@ -379,11 +393,22 @@ class Adaptor:
                 self.in_contact,
                 self.controller.translational_inertia(state),
                 cfg.contact_stiffness_n_per_m or 0.0,
+                state.time_s,
             )
             if brake.any():
                 self._brake_wrench[:3] = brake
                 extra = self._brake_wrench
-        tau = self.controller.compute(state, self.target_pos_base_m, self.target_rot_base, g, twist, extra)
+        target = self.target_pos_base_m
+        u = self.approach.guard_dir
+        if u is not None:
+            # near a surface the spring may push toward it with at most the touch force: the brake
+            # then only has the arm's momentum to take, not the lead a blocked VLA keeps adding
+            e_u = float((target - state.tcp_pos_base_m) @ u)
+            k_u = float(u @ (k_prop * u))
+            cap = cfg.approach.touch_force_n / max(k_u, 1e-6)
+            if e_u > cap:
+                target = np.subtract(target, (e_u - cap) * u, out=self._guarded_target)
+        tau = self.controller.compute(state, target, self.target_rot_base, g, twist, extra)
         if cfg.energy_tank:
             v = self.controller.last_twist[:3]
             if twist is not None:

@@ -16,6 +16,7 @@ import numpy as np
 
 from compliantvla import __version__
 from compliantvla.coach.factory import COACH_KINDS
+from compliantvla.motion import APPROACH_GATES
 
 
 def _tasks(text: str) -> tuple[str, ...]:
@@ -48,7 +49,9 @@ def _protocol(args: argparse.Namespace):
             coach_timeout_s=args.coach_timeout,
             coach_grace_s=args.coach_grace,
             motion=MotionConfig(enabled=args.motion_target, feedforward=args.feedforward),
-            approach=ApproachConfig(enabled=args.approach_limit),
+            approach=ApproachConfig(
+                enabled=args.approach_limit is not None, gate=args.approach_limit or "command"
+            ),
         ),
     )
 
@@ -159,9 +162,15 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--approach-limit",
-        action="store_true",
-        help="adaptor: brake the approach to the first-touch speed (ISO/TS 15066, F = v sqrt(k m); "
-        "off by default, see docs/RESULTS.md)",
+        nargs="?",
+        const="command",
+        default=None,
+        choices=APPROACH_GATES,
+        metavar="GATE",
+        help="adaptor: brake the approach to the first-touch speed (ISO/TS 15066, F = v sqrt(k m)) "
+        "where a touch is expected: 'proximity' (the wrist proximity sensor's gap along the motion) "
+        "or 'command' (the coach's Approaching, slow rows; the bare flag); off by default, see "
+        "docs/RESULTS.md",
     )
     p.add_argument(
         "--feedforward",

@@ -183,17 +183,41 @@ class EquilibriumTarget:
 class ApproachConfig:
     """Knobs of the impact-aware approach (``ApproachLimiter``), with units.
 
-    Off by default: on R1/R2 tuning seeds 0-9 the gated limiter changed the episodes tripping the
-    1 kHz verdict by -2 to +2 of 10, and braking every commanded axis (no gating) removed most
-    trips but timed every episode out (docs/RESULTS.md, "First touches").
+    ``gate`` says where a touch is expected:
+
+    - ``"proximity"``: where a proximity reading (``set_proximity``: the gap to the next surface
+      along the TCP's motion, from a wrist depth/ToF sensor; ``envs/proximity.py`` in MuJoCo) is
+      short: the speed along the motion is bounded by a braking profile
+      ``v <= sqrt(v_touch^2 + 2 a gap)`` that reaches the ISO/TS 15066 touch speed at the surface;
+    - ``"command"``: where the coach says Approaching or is silent, or the commanded rows are slow
+      (measured on R1/R2 tuning seeds 0-9: the gated limiter changed the episodes tripping the
+      1 kHz verdict by -2 to +2 of 10; docs/RESULTS.md, "First touches").
+
+    With ``"command"``, a hand that left a contact within ``AdaptorConfig.contact_hold_s`` is
+    braked to the touch speed along the direction into it (with ``"proximity"`` the sensor sees
+    the surface it left). While the hand touches, nothing is braked.
     """
 
     enabled: bool = False
-    touch_force_n: float = 20.0  # the first-touch peak the speed bound aims at
+    gate: str = "command"  # "command" or "proximity" (APPROACH_GATES)
+    touch_force_n: float = 15.0  # the first-touch peak the speed bound aims at
     slow_command_m_per_s: float = 0.15  # commanded speeds below this are "approaching"
-    braking_time_s: float = 0.01  # the brake's damper: D = m_eff / braking_time_s
+    braking_time_s: float = 0.003  # the brake's damper: D = m_eff / braking_time_s
     min_speed_m_per_s: float = 0.01  # the bound never goes below this
     axis_share: float = 0.2  # an axis is braked where the commanded direction has this share of it
+    braking_decel_m_per_s2: float = 0.5  # the proximity profile's deceleration a
+    proximity_margin_m: float = 0.003  # the profile reaches the touch speed this far out
+    proximity_period_s: float = 0.01  # how often the gap is read (a wrist depth camera: 90 Hz)
+    min_sense_speed_m_per_s: float = 0.005  # below this speed there is no direction to look along
+
+    def __post_init__(self) -> None:
+        if self.gate not in APPROACH_GATES:
+            raise ValueError(f"approach gate must be one of {APPROACH_GATES}, got {self.gate!r}")
+        if self.braking_decel_m_per_s2 <= 0 or self.proximity_period_s <= 0:
+            raise ValueError("braking_decel_m_per_s2 and proximity_period_s must be positive")
+
+
+APPROACH_GATES = ("command", "proximity")
 
 
 class ApproachLimiter:
@@ -214,6 +238,17 @@ class ApproachLimiter:
         self._approach_dirs: list[np.ndarray] = []
         self._contact_dir = np.zeros(3)  # unit vector into the last contact
         self.guarded = False
+        # the last proximity readings: gaps [m] along unit directions, and when they were read
+        self.gap_m = math.inf  # the shortest (for the trace)
+        self._gaps = np.full(4, math.inf)
+        self._gap_dirs = np.zeros((4, 3))
+        self._sense_dirs = np.zeros((4, 3))
+        self._n_gaps = 0
+        self._gap_time_s = -math.inf
+        self._next_sense_s = 0.0
+        # where a surface is near (proximity gate): the unit direction toward it, else None; the
+        # adaptor then bounds the spring's push along it to the touch force
+        self.guard_dir: np.ndarray | None = None
 
     def reset(self) -> None:
         self.speed_bound_m_per_s = math.inf
@@ -221,6 +256,48 @@ class ApproachLimiter:
         self._approach_dirs = []
         self._contact_dir[:] = 0.0
         self.guarded = False
+        self.gap_m = math.inf
+        self._gaps[:] = math.inf
+        self._n_gaps = 0
+        self._gap_time_s = -math.inf
+        self._next_sense_s = 0.0
+
+    def proximity_directions(self, velocity_m_per_s: np.ndarray, time_s: float) -> np.ndarray | None:
+        """The unit directions (k, 3) to read the gap along now, or None if no reading is due.
+
+        The TCP's direction of motion and each Cartesian axis it moves along (a stroke along a
+        board that sinks toward it meets the board along z, not along the stroke). Called by
+        whoever owns the sensor, at any rate; readings are asked for every ``proximity_period_s``.
+        """
+        cfg = self.config
+        if not (cfg.enabled and cfg.gate == "proximity") or time_s < self._next_sense_s - 1e-9:
+            return None
+        self._next_sense_s = time_s + cfg.proximity_period_s
+        speed = math.sqrt(float(velocity_m_per_s @ velocity_m_per_s))
+        self._n_gaps = 0
+        if speed < cfg.min_sense_speed_m_per_s:
+            return None
+        dirs = self._sense_dirs
+        dirs[0] = velocity_m_per_s / speed
+        k = 1
+        for i in range(3):
+            if abs(velocity_m_per_s[i]) > cfg.min_sense_speed_m_per_s and abs(dirs[0, i]) < 0.999:
+                dirs[k] = 0.0
+                dirs[k, i] = 1.0 if velocity_m_per_s[i] > 0 else -1.0
+                k += 1
+        return dirs[:k]
+
+    def set_proximity(self, gaps_m: np.ndarray, directions: np.ndarray, time_s: float) -> None:
+        """Proximity readings: ``gaps_m`` (k,) [m] to the next surface along the unit ``directions``
+        (k, 3); a non-finite or negative gap means nothing in range."""
+        k = min(len(gaps_m), len(self._gaps))
+        for i in range(k):
+            g = float(gaps_m[i])
+            self._gaps[i] = g if math.isfinite(g) and g >= 0.0 else math.inf
+        self._gap_dirs[:k] = directions[:k]
+        self._n_gaps = k
+        self._gap_time_s = time_s
+        self.gap_m = float(self._gaps[:k].min()) if k else math.inf
 
     def set_row(self, commanded_motion_m: np.ndarray, step_period_s: float, guarded: bool) -> None:
         """``guarded``: the caller's judgement (coach phase Approaching, coach silent); a slow
@@ -241,18 +318,22 @@ class ApproachLimiter:
         in_contact: bool,
         lambda_pos: np.ndarray,
         contact_stiffness_n_per_m: float,
+        time_s: float = 0.0,
     ) -> np.ndarray:
         """The braking force for this tick. ``touching``: the force is above the onset now;
         ``in_contact``: a contact within the hold time (the hand may be off the surface again)."""
         cfg = self.config
         self.brake_n[:] = 0.0
         self.speed_bound_m_per_s = math.inf
+        self.guard_dir = None
         if not cfg.enabled:
             return self.brake_n
         if touching:
             f = math.sqrt(float(force_lp_n @ force_lp_n))
             self._contact_dir[:] = -force_lp_n / f  # the surface pushes the hand out of it
             return self.brake_n
+        if cfg.gate == "proximity":  # the sensor sees a surface just left too
+            return self._proximity_brake(velocity_m_per_s, lambda_pos, contact_stiffness_n_per_m, time_s)
         if in_contact:
             dirs = [self._contact_dir] if self._contact_dir.any() else []
         elif self.guarded:
@@ -267,6 +348,34 @@ class ApproachLimiter:
             )
             self.speed_bound_m_per_s = min(self.speed_bound_m_per_s, bound)
             v_u = float(velocity_m_per_s @ u)
+            if v_u > bound:
+                self.brake_n -= (m / cfg.braking_time_s) * (v_u - bound) * u
+        return self.brake_n
+
+    def _proximity_brake(
+        self, velocity_m_per_s: np.ndarray, lambda_pos: np.ndarray, contact_stiffness: float, time_s: float
+    ) -> np.ndarray:
+        """Brake along each reading's direction to the profile sqrt(v_touch^2 + 2 a (gap - margin))."""
+        cfg = self.config
+        elapsed = max(time_s - self._gap_time_s, 0.0)
+        for i in range(self._n_gaps):
+            if not math.isfinite(self._gaps[i]):
+                continue
+            u = self._gap_dirs[i]
+            v_u = float(velocity_m_per_s @ u)
+            if v_u <= 0.0:
+                continue
+            # the gap now: the reading minus what the TCP travelled since (the sensor runs slower)
+            gap = max(self._gaps[i] - v_u * elapsed, 0.0)
+            m = directional_mass_kg(lambda_pos, u)
+            v_touch = max(
+                cfg.min_speed_m_per_s, touch_speed_limit_m_per_s(cfg.touch_force_n, contact_stiffness, m)
+            )
+            room = max(gap - cfg.proximity_margin_m, 0.0)
+            bound = math.sqrt(v_touch * v_touch + 2.0 * cfg.braking_decel_m_per_s2 * room)
+            if bound < self.speed_bound_m_per_s:
+                self.speed_bound_m_per_s = bound
+                self.guard_dir = u
             if v_u > bound:
                 self.brake_n -= (m / cfg.braking_time_s) * (v_u - bound) * u
         return self.brake_n

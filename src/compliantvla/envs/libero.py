@@ -61,6 +61,7 @@ import numpy as np
 from compliantvla.coach.base import ImpedanceRange
 from compliantvla.controller import RobotState
 from compliantvla.envs.base import Observation, TaskSpec
+from compliantvla.envs.proximity import MujocoProximity, subtree_body_ids
 
 SETTLE_STEPS = 10
 NOOP_ACTION = np.array([0.0] * 6 + [-1.0])
@@ -199,6 +200,15 @@ class LiberoEnv:
         base = m.body("robot0_base").id
         self.world_p_base = np.array(self.data.xpos[base])
         self.world_R_base = np.array(self.data.xmat[base]).reshape(3, 3)
+        # the wrist proximity sensor the approach limiter reads (envs/proximity.py)
+        self.proximity = MujocoProximity(
+            m,
+            self.data,
+            self._tcp,
+            robot_body_ids=subtree_body_ids(m, base),
+            left_finger_body_ids=subtree_body_ids(m, m.body("gripper0_leftfinger").id),
+            right_finger_body_ids=subtree_body_ids(m, m.body("gripper0_rightfinger").id),
+        )
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
         self._mfull = np.zeros((m.nv, m.nv))
@@ -322,6 +332,10 @@ class LiberoEnv:
         """After an env step driven through the tick interface: LIBERO's per-step object states."""
         self._env.env._post_process()
         self.step_count += 1
+
+    def proximity_m(self, direction_base: np.ndarray) -> float:
+        """The gap [m] from the hand to the next surface along ``direction_base`` (inf: none)."""
+        return self.proximity.gap_m(self.world_R_base @ direction_base)
 
     # --- observation ---------------------------------------------------------------------------------
 

@@ -75,6 +75,7 @@ def _trace_buffers(n: int) -> dict[str, Any]:
         "effective_mass_kg": np.zeros((n, 6)),  # diag(Lambda): kg, kg m^2
         "tank_energy_j": np.zeros(n),
         "speed_bound_m_per_s": np.full(n, np.inf),  # approach limiter's bound (inf: none)
+        "proximity_gap_m": np.full(n, np.inf),  # the proximity sensor's shortest gap (inf: none)
         "lead_bound_m": np.zeros((n, 3)),
         "in_contact": np.zeros(n, dtype=bool),
     }
@@ -141,6 +142,8 @@ def run_episode(
         adaptor = Adaptor(coach, task.impedance_range, adaptor_cfg)
         adaptor.reset(env.robot_state(), coach_input)
 
+    # the wrist proximity sensor, where the backend has one and the approach limiter reads it
+    sense = getattr(env, "proximity_m", None) if adaptor is not None else None
     base_k = getattr(env, "baseline_gains", None)
     outcome, reason = "timeout", f"no success within {max_steps} env steps"
     steps = 0
@@ -169,6 +172,10 @@ def run_episode(
                 for _ in range(task.ticks_per_step):
                     s = env.robot_state()
                     phys_mon.update(s.wrench_base_n)
+                    if sense is not None:
+                        dirs = adaptor.proximity_directions(s)
+                        if dirs is not None:
+                            adaptor.set_proximity([sense(u) for u in dirs], dirs, s.time_s)
                     env.apply(adaptor.tick(s), adaptor.gripper)
                     env.tick()
                 env.end_step()
@@ -194,6 +201,7 @@ def run_episode(
                 tr["effective_mass_kg"][step] = adaptor.m_eff
                 tr["tank_energy_j"][step] = adaptor.tank.energy_j
                 tr["speed_bound_m_per_s"][step] = adaptor.approach.speed_bound_m_per_s
+                tr["proximity_gap_m"][step] = adaptor.approach.gap_m
                 tr["lead_bound_m"][step] = adaptor.target.lead_bound_m
                 tr["in_contact"][step] = adaptor.in_contact
             elif base_k is not None:

@@ -34,6 +34,7 @@ from compliantvla.envs.mujoco.robot import (
     HOME_Q_RAD,
     franka_spec,
 )
+from compliantvla.envs.proximity import MujocoProximity, subtree_body_ids
 from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
 
 TABLE_TOP_Z_M = 0.0
@@ -114,6 +115,15 @@ class FrankaScene:
         self._gripper_cmd = -1.0
         self.step_count = 0
         self.rng = np.random.default_rng(0)
+        # the wrist proximity sensor the approach limiter reads (envs/proximity.py)
+        self.proximity = MujocoProximity(
+            m,
+            self.data,
+            self._tcp,
+            robot_body_ids=subtree_body_ids(m, m.body("base").id),
+            left_finger_body_ids={m.body("left_finger").id},
+            right_finger_body_ids={m.body("right_finger").id},
+        )
 
     # --- scene construction ------------------------------------------------------------------
 
@@ -278,6 +288,10 @@ class FrankaScene:
     def end_step(self) -> None:
         """Bookkeeping after an env step driven through the tick interface."""
         self.step_count += 1
+
+    def proximity_m(self, direction_base: np.ndarray) -> float:
+        """The gap [m] from the hand to the next surface along ``direction_base`` (inf: none)."""
+        return self.proximity.gap_m(direction_base)  # the base frame is the world frame here
 
     def observe(self, images: bool = False) -> Observation:
         s = self.robot_state()
