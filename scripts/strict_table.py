@@ -5,7 +5,7 @@ Per task, severity and stage: success, decisive (env-rate) force-violation failu
 trip the 1 kHz verdict, timeouts, median env steps to success; then the adaptor/baseline ratio of
 median steps over the seeds where both stages succeed, and the sums the issue's criteria use.
 
-    .venv/bin/python scripts/strict_table.py runs/a [runs/b ...]
+    .venv/bin/python scripts/strict_table.py runs/a [runs/b ...] [--seeds 100-109] [--tasks T4,T6]
 
 Episodes of the same (task, severity, stage, seed) in a later folder replace earlier ones, so an
 adaptor-only rerun can be laid over a run that holds both stages.
@@ -37,10 +37,22 @@ def _load(paths: list[str]) -> dict[tuple, dict]:
 
 
 def main(argv: list[str]) -> int:
+    seeds = tasks = None
+    if "--seeds" in argv:
+        i = argv.index("--seeds")
+        lo, hi = (int(x) for x in argv[i + 1].split("-"))
+        seeds, argv = range(lo, hi + 1), argv[:i] + argv[i + 2 :]
+    if "--tasks" in argv:
+        i = argv.index("--tasks")
+        tasks, argv = set(argv[i + 1].split(",")), argv[:i] + argv[i + 2 :]
     if not argv:
         print(__doc__)
         return 2
-    eps = _load(argv)
+    eps = {
+        k: r
+        for k, r in _load(argv).items()
+        if (seeds is None or k[3] in seeds) and (tasks is None or k[0] in tasks)
+    }
     keys = sorted({(t, s) for t, s, _, _ in eps})
     cols = ["task", "sev", "stage", "n", "success", "env-rate FV", "1 kHz trips", "timeouts"]
     print("| " + " | ".join([*cols, "median steps", "steps ratio"]) + " |")
