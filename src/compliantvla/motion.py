@@ -207,6 +207,10 @@ class ApproachConfig:
     axis_share: float = 0.2  # an axis is braked where the commanded direction has this share of it
     braking_decel_m_per_s2: float = 0.5  # the proximity profile's deceleration a
     proximity_margin_m: float = 0.003  # the profile reaches the touch speed this far out
+    # a gap this short for this long is a contact, not an approach: a light object pushed, a held
+    # one sliding on a shelf (their force stays under the onset, so only the gap says so)
+    surface_gap_m: float = 0.0015
+    surface_settle_s: float = 0.05
     proximity_period_s: float = 0.01  # how often the gap is read (a wrist depth camera: 90 Hz)
     min_sense_speed_m_per_s: float = 0.005  # below this speed there is no direction to look along
 
@@ -246,6 +250,7 @@ class ApproachLimiter:
         self._n_gaps = 0
         self._gap_time_s = -math.inf
         self._next_sense_s = 0.0
+        self._surface_since_s = math.inf  # since when the gap has been a contact's
         # where a surface is near (proximity gate): the unit direction toward it, else None; the
         # adaptor then bounds the spring's push along it to the touch force
         self.guard_dir: np.ndarray | None = None
@@ -261,6 +266,7 @@ class ApproachLimiter:
         self._n_gaps = 0
         self._gap_time_s = -math.inf
         self._next_sense_s = 0.0
+        self._surface_since_s = math.inf
 
     def proximity_directions(self, velocity_m_per_s: np.ndarray, time_s: float) -> np.ndarray | None:
         """The unit directions (k, 3) to read the gap along now, or None if no reading is due.
@@ -298,6 +304,10 @@ class ApproachLimiter:
         self._n_gaps = k
         self._gap_time_s = time_s
         self.gap_m = float(self._gaps[:k].min()) if k else math.inf
+        if self.gap_m > self.config.surface_gap_m:
+            self._surface_since_s = math.inf
+        elif not math.isfinite(self._surface_since_s):
+            self._surface_since_s = time_s
 
     def set_row(self, commanded_motion_m: np.ndarray, step_period_s: float, guarded: bool) -> None:
         """``guarded``: the caller's judgement (coach phase Approaching, coach silent); a slow
@@ -357,6 +367,8 @@ class ApproachLimiter:
     ) -> np.ndarray:
         """Brake along each reading's direction to the profile sqrt(v_touch^2 + 2 a (gap - margin))."""
         cfg = self.config
+        if time_s - self._surface_since_s >= cfg.surface_settle_s:
+            return self.brake_n  # resting on or pushing along a surface: no impact to come
         elapsed = max(time_s - self._gap_time_s, 0.0)
         for i in range(self._n_gaps):
             if not math.isfinite(self._gaps[i]):
