@@ -42,9 +42,10 @@ from compliantvla import impedance as imp
 from compliantvla.coach.base import Advice, Coach, CoachInput, ImpedanceRange, Phase
 from compliantvla.coach.rules import RuleCoach
 from compliantvla.coach.runner import CoachRunner
-from compliantvla.controller import ControllerConfig, Gains, ImpedanceController, RobotState, rotvec_to_mat
+from compliantvla.controller import ControllerConfig, Gains, ImpedanceController, RobotState
 from compliantvla.motion import ApproachConfig, ApproachLimiter, EquilibriumTarget, MotionConfig
 from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
+from compliantvla.rotations import rotvec_to_mat
 
 log = logging.getLogger(__name__)
 

@@ -16,10 +16,19 @@ The controller knows nothing about MuJoCo or any simulator: it reads a ``RobotSt
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+# The rotation helpers live in rotations.py; re-exported here for code that imported them from here.
+from compliantvla.rotations import (  # noqa: F401
+    mat_to_quat,
+    orientation_error,
+    quat_conj,
+    quat_log,
+    quat_mul,
+    rotvec_to_mat,
+)
 
 FRANKA_TORQUE_LIMIT_NM = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 
@@ -57,72 +66,6 @@ class RobotState:
     def tcp_velocity(self) -> np.ndarray:
         """[v; w] (6,) in the base frame."""
         return self.jac_base @ self.dq_rad_per_s
-
-
-# --- rotation helpers (numpy; quaternions are w, x, y, z) -----------------------------------------
-
-
-def mat_to_quat(rot: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> unit quaternion (w, x, y, z), w >= 0."""
-    m = rot
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = np.array([0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s])
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = np.array([(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s])
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = np.array([(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s])
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = np.array([(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s])
-    q /= math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    return q if q[0] >= 0 else -q
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
-def quat_log(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion -> rotation vector (3,), angle in [0, pi] (shortest way)."""
-    if q[0] < 0:
-        q = -q
-    v = q[1:]
-    s = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    if s < 1e-12:
-        return 2.0 * v
-    return 2.0 * np.arctan2(s, q[0]) * v / s
-
-
-def rotvec_to_mat(rv: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotation vector -> rotation matrix."""
-    th = float(np.linalg.norm(rv))
-    if th < 1e-12:
-        return np.eye(3)
-    k = rv / th
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * (kx @ kx)
-
-
-def orientation_error(rot_desired: np.ndarray, rot: np.ndarray) -> np.ndarray:
-    """Rotation vector e (base frame) with R_d = exp(e) R, the shortest rotation."""
-    return quat_log(mat_to_quat(rot_desired @ rot.T))
 
 
 # --- the controller ------------------------------------------------------------------------------

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.controller import orientation_error, rotvec_to_mat
+from compliantvla.rotations import orientation_error, rotvec_to_mat
 
 
 @dataclass(frozen=True)

@@ -61,6 +61,7 @@ import numpy as np
 from compliantvla.coach.base import ImpedanceRange
 from compliantvla.controller import RobotState
 from compliantvla.envs.base import Observation, TaskSpec
+from compliantvla.rotations import quat_xyzw_to_axis_angle
 
 SETTLE_STEPS = 10
 NOOP_ACTION = np.array([0.0] * 6 + [-1.0])
@@ -95,16 +96,6 @@ LIBERO_TASKS: dict[str, LiberoTask] = {
         LiberoTask("T8", "libero_10", 9, "transmit", ImpedanceRange(300.0, 1500.0), "mug in microwave"),
     )
 }
-
-
-def _quat_xyzw_to_axisangle(quat_xyzw: np.ndarray) -> np.ndarray:
-    """robosuite's ``quat2axisangle`` (the one openpi's LIBERO example uses), numpy only."""
-    q = np.array(quat_xyzw, dtype=np.float64)
-    q[3] = np.clip(q[3], -1.0, 1.0)
-    den = np.sqrt(1.0 - q[3] * q[3])
-    if np.isclose(den, 0.0):
-        return np.zeros(3)
-    return (q[:3] * 2.0 * np.arccos(q[3])) / den
 
 
 class LiberoEnv:
@@ -337,7 +328,7 @@ class LiberoEnv:
         return np.concatenate(
             [
                 o["robot0_eef_pos"].obs,
-                _quat_xyzw_to_axisangle(o["robot0_eef_quat"].obs),
+                quat_xyzw_to_axis_angle(o["robot0_eef_quat"].obs),
                 o["robot0_gripper_qpos"].obs,
             ]
         )

@@ -56,9 +56,10 @@ from typing import Any
 import numpy as np
 
 from compliantvla.coach.base import ImpedanceRange
-from compliantvla.controller import RobotState, mat_to_quat, quat_log
+from compliantvla.controller import RobotState
 from compliantvla.envs.base import Observation, TaskSpec
 from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
+from compliantvla.rotations import mat_to_rotvec, rotvec_to_xyz_euler
 
 # SAPIEN's pinocchio wrapper (mass matrix, Coriolis: called every tick) and ManiSkill's agent emit
 # numpy-2 / pinocchio deprecation warnings on every call: ~150 per env step, which costs time.
@@ -170,17 +171,6 @@ def _pose_np(pose: Any) -> tuple[np.ndarray, np.ndarray]:
     """A (batched, size 1) ManiSkill Pose -> (position (3,), rotation (3, 3)), float64."""
     t = pose.to_transformation_matrix()[0].detach().cpu().numpy().astype(np.float64)
     return t[:3, 3].copy(), t[:3, :3].copy()
-
-
-def rotvec_to_xyz_euler(rotvec_rad: np.ndarray) -> np.ndarray:
-    """Rotation vector -> intrinsic XYZ Euler angles (R = Rx(a) Ry(b) Rz(c)), pd_ee_delta_pose's input."""
-    from compliantvla.controller import rotvec_to_mat
-
-    r = rotvec_to_mat(np.asarray(rotvec_rad, dtype=np.float64))
-    b = np.arcsin(np.clip(r[0, 2], -1.0, 1.0))
-    a = np.arctan2(-r[1, 2], r[2, 2])
-    c = np.arctan2(-r[0, 1], r[0, 0])
-    return np.array([a, b, c])
 
 
 class ManiSkillEnv:
@@ -483,7 +473,7 @@ class ManiSkillEnv:
             time_s=self._time_s,
             instruction=self.task.instruction,
             gripper_opening_m=float(fingers.sum()),
-            state=np.concatenate([s.tcp_pos_base_m, quat_log(mat_to_quat(s.tcp_rot_base)), fingers]),
+            state=np.concatenate([s.tcp_pos_base_m, mat_to_rotvec(s.tcp_rot_base), fingers]),
             images=self.render() if images else {},
             privileged=self.privileged(),
         )

@@ -21,10 +21,10 @@ import numpy as np
 
 from compliantvla.adaptor import Adaptor, AdaptorConfig
 from compliantvla.coach.base import Coach, CoachInput, ImpedanceRange
-from compliantvla.controller import mat_to_quat, quat_log
 from compliantvla.envs.base import Env
 from compliantvla.policies.base import Policy, PolicyError
 from compliantvla.policies.chunking import ChunkExecutor, ChunkingConfig
+from compliantvla.rotations import mat_to_rotvec
 from compliantvla.safety import ForceMonitor
 
 STAGES = ("baseline", "adaptor")
@@ -179,7 +179,7 @@ def run_episode(
             tr["time_s"][step] = s.time_s
             tr["wrench_n"][step] = s.wrench_base_n
             tr["ee_pos_m"][step] = s.tcp_pos_base_m
-            tr["ee_rotvec_rad"][step] = quat_log(mat_to_quat(s.tcp_rot_base))
+            tr["ee_rotvec_rad"][step] = mat_to_rotvec(s.tcp_rot_base)
             tr["gripper"][step] = float(action[6])
             if adaptor is not None:
                 tr["stiffness_n_per_m"][step] = adaptor.k_final

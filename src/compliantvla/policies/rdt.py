@@ -54,7 +54,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from compliantvla.controller import mat_to_quat, quat_log
 from compliantvla.envs.base import Observation
 from compliantvla.policies.base import (
     ACTION_DIM,
@@ -63,6 +62,7 @@ from compliantvla.policies.base import (
     ActionChunk,
     PolicyError,
 )
+from compliantvla.rotations import mat_to_rotvec
 
 RDT_CONTROL_HZ = 25
 RDT_CHUNK_ROWS = 64
@@ -108,7 +108,7 @@ def joint_targets_to_ee_deltas(
     for k, target in enumerate(targets):
         pos, rot = fk(target[:7])
         rows[k, :3] = (pos - prev_pos) / POSITION_SCALE_M
-        rows[k, 3:6] = quat_log(mat_to_quat(rot @ prev_rot.T)) / ROTATION_SCALE_RAD
+        rows[k, 3:6] = mat_to_rotvec(rot @ prev_rot.T) / ROTATION_SCALE_RAD
         rows[k, 6] = -target[7]
         prev_pos, prev_rot = pos, rot
     return np.clip(rows, -1.0, 1.0)

@@ -19,14 +19,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from compliantvla.controller import (
-    Gains,
-    ImpedanceController,
-    RobotState,
-    mat_to_quat,
-    quat_log,
-    rotvec_to_mat,
-)
+from compliantvla.controller import Gains, ImpedanceController, RobotState
 from compliantvla.envs.base import Observation, TaskSpec
 from compliantvla.envs.mujoco.robot import (
     ARM_JOINTS,
@@ -35,6 +28,7 @@ from compliantvla.envs.mujoco.robot import (
     franka_spec,
 )
 from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
+from compliantvla.rotations import mat_to_rotvec, rotvec_to_mat
 
 TABLE_TOP_Z_M = 0.0
 IMAGE_SIZE_PX = 224
@@ -281,7 +275,7 @@ class FrankaScene:
 
     def observe(self, images: bool = False) -> Observation:
         s = self.robot_state()
-        rotvec = quat_log(mat_to_quat(s.tcp_rot_base))
+        rotvec = mat_to_rotvec(s.tcp_rot_base)
         fingers = self.data.qpos[self._finger_qpos].copy()
         return Observation.from_robot_state(
             s,

@@ -31,8 +31,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from compliantvla.controller import orientation_error
 from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD, ActionChunk
+from compliantvla.rotations import orientation_error
 
 
 @dataclass(frozen=True)

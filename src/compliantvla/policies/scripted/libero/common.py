@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from compliantvla.policies.scripted.base import ScriptedPolicy, Waypoint
+from compliantvla.rotations import axis_angle_to_mat
 
 OPEN, CLOSE = -1.0, 1.0
 UP = np.array([0.0, 0.0, 1.0])
@@ -199,10 +200,9 @@ def pitched(approach: np.ndarray, pitch_down_rad: float, roll_rad: float) -> np.
     r = facing(approach, roll_rad)
     side = np.cross(np.array([0.0, 0.0, -1.0]), r[:, 2])
     side /= np.linalg.norm(side)
-    # Rodrigues rotation about the horizontal ``side`` axis; its sign takes the approach downward
-    k = np.array([[0.0, -side[2], side[1]], [side[2], 0.0, -side[0]], [-side[1], side[0], 0.0]])
+    # a rotation about the horizontal ``side`` axis; its sign takes the approach downward
     for angle in (pitch_down_rad, -pitch_down_rad):
-        rot = np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+        rot = axis_angle_to_mat(side, angle)
         if (rot @ r)[2, 2] <= 0.0:
             return rot @ r
     return r

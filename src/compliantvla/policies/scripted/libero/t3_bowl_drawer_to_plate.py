@@ -43,7 +43,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.controller import orientation_error
 from compliantvla.policies.scripted.base import Waypoint
 from compliantvla.policies.scripted.libero.common import (
     CLOSE,
@@ -55,6 +54,7 @@ from compliantvla.policies.scripted.libero.common import (
     top_down,
     yaw_to_fingers,
 )
+from compliantvla.rotations import orientation_error
 
 BOWL = "akita_black_bowl_1"
 PLATE = "plate_1_main"

@@ -44,7 +44,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.controller import orientation_error
 from compliantvla.policies.scripted.base import Waypoint
 from compliantvla.policies.scripted.libero.common import (
     CLOSE,
@@ -57,6 +56,7 @@ from compliantvla.policies.scripted.libero.common import (
     rim_grasp_point,
     top_down,
 )
+from compliantvla.rotations import orientation_error
 
 HANDLE_GEOM = "wooden_cabinet_1_g18"
 DRAWER_BODY = "wooden_cabinet_1_cabinet_top"

@@ -41,7 +41,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.controller import orientation_error
 from compliantvla.policies.scripted.base import Waypoint
 from compliantvla.policies.scripted.libero.common import (
     CLOSE,
@@ -51,6 +50,7 @@ from compliantvla.policies.scripted.libero.common import (
     env_of,
     top_down,
 )
+from compliantvla.rotations import orientation_error
 
 PLATE = "plate_1_main"
 CHEESE = "cream_cheese_1_main"

@@ -32,7 +32,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.controller import orientation_error
 from compliantvla.policies.scripted.base import Waypoint
 from compliantvla.policies.scripted.libero.common import (
     CLOSE,
@@ -47,6 +46,7 @@ from compliantvla.policies.scripted.libero.common import (
     rim_grasp_point,
     top_down,
 )
+from compliantvla.rotations import orientation_error
 
 BOWL = "akita_black_bowl_1"
 DRAWER_BODY = "white_cabinet_1_cabinet_bottom"

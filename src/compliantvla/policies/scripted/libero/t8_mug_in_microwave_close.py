@@ -36,7 +36,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.controller import orientation_error
 from compliantvla.policies.scripted.base import Waypoint
 from compliantvla.policies.scripted.libero.common import (
     CLOSE,
@@ -49,6 +48,7 @@ from compliantvla.policies.scripted.libero.common import (
     hold_while_turning,
     pitched,
 )
+from compliantvla.rotations import orientation_error
 
 MUG = "white_yellow_mug_1_main"
 MUG_HANDLE_GEOM = "white_yellow_mug_1_g1"  # the handle's vertical bar

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.controller import orientation_error, rotvec_to_mat
 from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD, ActionChunk
 from compliantvla.policies.scripted.base import ScriptedPolicy, Waypoint
+from compliantvla.rotations import orientation_error, rotvec_to_mat
 
 DOWN = np.array([0.0, 0.0, -1.0])
 

@@ -52,13 +52,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.controller import orientation_error, rotvec_to_mat
 from compliantvla.policies.scripted.maniskill.base import (
     PoseScriptedPolicy,
     PoseWaypoint,
     carry_target,
     grasp_rotation,
 )
+from compliantvla.rotations import orientation_error, rotvec_to_mat
 
 ALIGN, INSERT = 5, 6  # stage indices of the waypoints below
 
