@@ -39,17 +39,22 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from compliantvla import impedance as imp
-from compliantvla.coach.base import Advice, Coach, CoachInput, ImpedanceRange, Phase
+from compliantvla.coach.base import Advice, Coach, CoachInput, Phase
 from compliantvla.coach.rules import RuleCoach
 from compliantvla.coach.runner import CoachRunner
-from compliantvla.controller import ControllerConfig, Gains, ImpedanceController, RobotState
+from compliantvla.controller import ControllerConfig, Gains, ImpedanceController
+from compliantvla.formats import (
+    ALPHA_MODES,
+    ORIENTATION_DAMPING_MODES,
+    ImpedanceRange,
+    RobotState,
+    check_choice,
+    row_deltas,
+    row_to_target,
+)
 from compliantvla.motion import ApproachConfig, ApproachLimiter, EquilibriumTarget, MotionConfig
-from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
-from compliantvla.rotations import rotvec_to_mat
 
 log = logging.getLogger(__name__)
-
-ORIENTATION_DAMPING_MODES = ("unit", "unit_capped", "lambda")
 
 
 @dataclass(frozen=True)
@@ -59,7 +64,7 @@ class AdaptorConfig:
     force_limit_n: float = 30.0
     alpha_soft_threshold_n: float = 20.0
     alpha_min: float = imp.ALPHA_MIN
-    alpha_mode: str = "axis"
+    alpha_mode: str = "axis"  # formats.ALPHA_MODES: per axis or from |F| (impedance.alpha_force)
     alpha_recovery_time_s: float = 0.05
     gain_filter_per_tick: float = imp.FRANKA_GAIN_FILTER_PER_TICK
     zeta: float = imp.ZETA
@@ -105,11 +110,8 @@ class AdaptorConfig:
     approach: ApproachConfig = field(default_factory=ApproachConfig)
 
     def __post_init__(self) -> None:
-        if self.orientation_damping not in ORIENTATION_DAMPING_MODES:
-            raise ValueError(
-                f"orientation_damping must be one of {ORIENTATION_DAMPING_MODES}, "
-                f"got {self.orientation_damping!r}"
-            )
+        check_choice("AdaptorConfig.orientation_damping", self.orientation_damping, ORIENTATION_DAMPING_MODES)
+        check_choice("AdaptorConfig.alpha_mode", self.alpha_mode, ALPHA_MODES)
         if self.max_stiffness_scale < 1.0:
             raise ValueError(f"max_stiffness_scale must be >= 1, got {self.max_stiffness_scale}")
 
@@ -240,18 +242,19 @@ class Adaptor:
     def set_action(self, state: RobotState, action: np.ndarray) -> None:
         """One action row -> Cartesian target relative to the current TCP pose (robosuite OSC convention)."""
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        self.commanded_motion_m = POSITION_SCALE_M * a[:3]
+        self.commanded_motion_m, delta_rotvec_rad = row_deltas(a)
         self.gripper = float(a[6])
         # the coach off the safety path: its silence counts as "may be about to touch"
         guarded = self.using_fallback or self.advice is None or self.phase is Phase.APPROACHING
         self.approach.set_row(self.commanded_motion_m, self.config.control_period_s, guarded)
         if self.config.motion.enabled:
             self.target.set_row(
-                state.tcp_pos_base_m, state.tcp_rot_base, self.commanded_motion_m, ROTATION_SCALE_RAD * a[3:6]
+                state.tcp_pos_base_m, state.tcp_rot_base, self.commanded_motion_m, delta_rotvec_rad
             )
             return
-        self.target_pos_base_m = state.tcp_pos_base_m + self.commanded_motion_m
-        self.target_rot_base = rotvec_to_mat(ROTATION_SCALE_RAD * a[3:6]) @ state.tcp_rot_base
+        self.target_pos_base_m, self.target_rot_base = row_to_target(
+            state.tcp_pos_base_m, state.tcp_rot_base, a
+        )
 
     def _with_force_peak(self, make_input: Callable[[], CoachInput]) -> Callable[[], CoachInput]:
         def build() -> CoachInput:

@@ -387,7 +387,8 @@ def _floats(text: str | None, n: tuple[int, ...]) -> np.ndarray | None:
 
 
 def cmd_coach(args: argparse.Namespace) -> int:
-    from compliantvla.coach.base import CoachInput, ImpedanceRange
+    from compliantvla.coach.base import CoachInput
+    from compliantvla.formats import ImpedanceRange
 
     force = _floats(args.force, (3, 6))
     wrench = np.zeros(6)

@@ -11,7 +11,8 @@
 - A non-finite input never produces a non-finite torque: the controller holds the last finite command
   and counts the event.
 
-The controller knows nothing about MuJoCo or any simulator: it reads a ``RobotState``.
+The controller knows nothing about MuJoCo or any simulator: it reads a ``RobotState``
+(``formats.py``; re-exported here).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from compliantvla.formats import RobotState
 
 # The rotation helpers live in rotations.py; re-exported here for code that imported them from here.
 from compliantvla.rotations import (  # noqa: F401
@@ -31,44 +34,6 @@ from compliantvla.rotations import (  # noqa: F401
 )
 
 FRANKA_TORQUE_LIMIT_NM = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
-
-
-@dataclass
-class RobotState:
-    """Everything the controller needs at one tick. Backends refresh the arrays in place."""
-
-    q_rad: np.ndarray
-    dq_rad_per_s: np.ndarray
-    tcp_pos_base_m: np.ndarray  # (3,)
-    tcp_rot_base: np.ndarray  # (3, 3) base_R_tcp
-    jac_base: np.ndarray  # (6, n): [linear; angular] TCP Jacobian in the base frame
-    mass_matrix: np.ndarray  # (n, n)
-    coriolis_nm: np.ndarray  # (n,) c(q, dq) the controller must add
-    gravity_nm: np.ndarray  # (n,) g(q) the controller must add (0 where the robot adds it)
-    wrench_base_n: np.ndarray  # (6,) external force/torque on the end effector, base frame
-    gripper_opening_m: float = 0.0
-    time_s: float = 0.0
-
-    @classmethod
-    def zeros(cls, n_joints: int = 7) -> RobotState:
-        return cls(
-            q_rad=np.zeros(n_joints),
-            dq_rad_per_s=np.zeros(n_joints),
-            tcp_pos_base_m=np.zeros(3),
-            tcp_rot_base=np.eye(3),
-            jac_base=np.zeros((6, n_joints)),
-            mass_matrix=np.eye(n_joints),
-            coriolis_nm=np.zeros(n_joints),
-            gravity_nm=np.zeros(n_joints),
-            wrench_base_n=np.zeros(6),
-        )
-
-    def tcp_velocity(self) -> np.ndarray:
-        """[v; w] (6,) in the base frame."""
-        return self.jac_base @ self.dq_rad_per_s
-
-
-# --- the controller ------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,8 @@
 A coach runs at ~1-2 Hz, off the safety path. It names the contact phase and proposes an anisotropic
 translational stiffness K = diag(kx, ky, kz) [N/m] and damping D [N s/m] for the variable impedance
 controller. The controller never waits for it (see ``coach.runner``).
+
+``ImpedanceRange`` lives in ``formats.py`` (re-exported here).
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+from compliantvla.formats import ImpedanceRange
 
 
 class Phase(enum.StrEnum):
@@ -24,29 +28,6 @@ class Phase(enum.StrEnum):
 
 
 PHASES: tuple[Phase, ...] = tuple(Phase)
-
-
-@dataclass(frozen=True)
-class ImpedanceRange:
-    """Translational stiffness range [N/m] a coach may choose from for one task.
-
-    This is the task's context ("wiping a whiteboard: 300-700 N/m"), inside the hardware range that
-    ``impedance.GainLimits`` enforces.
-    """
-
-    min_n_per_m: float
-    max_n_per_m: float
-
-    def __post_init__(self) -> None:
-        if not (0 < self.min_n_per_m <= self.max_n_per_m):
-            raise ValueError(f"invalid impedance range [{self.min_n_per_m}, {self.max_n_per_m}] N/m")
-
-    def clip(self, stiffness_n_per_m: np.ndarray) -> np.ndarray:
-        return np.clip(stiffness_n_per_m, self.min_n_per_m, self.max_n_per_m)
-
-    def lerp(self, fraction: float) -> float:
-        """The stiffness a fraction of the way from the range's minimum to its maximum."""
-        return self.min_n_per_m + float(np.clip(fraction, 0.0, 1.0)) * (self.max_n_per_m - self.min_n_per_m)
 
 
 @dataclass

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from compliantvla.coach.base import Coach
+from compliantvla.formats import COACH_MODES, check_choice
 
 COACH_KINDS: tuple[str, ...] = ("offline", "rules", "scenario", "openai", "replay")
 # What ``offline`` means. v2, since on R1 and R2 (5 seeds each, severity 1) it gives the same advice,
@@ -39,13 +40,14 @@ class CoachSpec:
     base_url: str | None = None  # openai: None means api.openai.com
     model: str | None = None  # openai: None means gpt-4o-mini
     api_key_env: str = "OPENAI_API_KEY"  # openai: the variable holding the key (the key is never stored)
-    mode: str = "two_step"  # openai: "two_step" (the paper) or "combined"
+    mode: str = "two_step"  # openai: "two_step" (the paper) or "combined" (formats.COACH_MODES)
     timeout_s: float | None = None  # openai: budget of one advise() call; None: VLMCoachConfig's
     replay_path: str | None = None  # replay: the recording
 
     def __post_init__(self) -> None:
         if self.kind not in COACH_KINDS:
             raise ValueError(f"unknown coach {self.kind!r}; expected one of {', '.join(COACH_KINDS)}")
+        check_choice("coach mode", self.mode, COACH_MODES)
         if self.kind == "replay" and not self.replay_path:
             raise ValueError("--coach replay needs --coach-replay PATH (an episode.json or results.json)")
 

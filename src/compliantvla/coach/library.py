@@ -61,10 +61,11 @@ from typing import Any
 import numpy as np
 
 from compliantvla.coach.base import PHASES, Phase
+from compliantvla.formats import MOTION_AXIS_ROLES
 
 log = logging.getLogger(__name__)
 
-AXIS_ROLES: frozenset[str] = frozenset({"free", "transmit"})
+AXIS_ROLES: frozenset[str] = frozenset(MOTION_AXIS_ROLES)
 CONTACT_AXES: frozenset[str] = frozenset({"z", "motion", "any"})
 METHODS: frozenset[str] = frozenset({"auto", "embed", "tfidf"})
 MIN_SCORE: dict[str, float] = {"embed": 0.45, "tfidf": 0.15}

@@ -39,9 +39,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.coach.base import Advice, CoachInput, ImpedanceRange, Phase
+from compliantvla.coach.base import Advice, CoachInput, Phase
 from compliantvla.coach.library import Match, ScenarioLibrary, ScenarioRetriever
 from compliantvla.coach.rules import RuleCoach
+from compliantvla.formats import MOTION_AXIS_ROLES, ImpedanceRange
 
 
 @dataclass
@@ -106,7 +107,7 @@ class ScenarioCoach(RuleCoach):
     def stiffness(self, phase: Phase, inp: CoachInput) -> np.ndarray:
         m = self.scenario_match(inp.instruction)
         extra = dict(inp.extra)
-        if extra.get("motion_axis_role") not in ("free", "transmit"):
+        if extra.get("motion_axis_role") not in MOTION_AXIS_ROLES:
             extra["motion_axis_role"] = m.scenario.primary_axis_role
         scoped = dataclasses.replace(inp, impedance_range=self.effective_range(inp), extra=extra)
         self.phase_fraction = self.phase_fractions(inp)

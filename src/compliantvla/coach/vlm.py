@@ -73,12 +73,13 @@ import numpy as np
 from PIL import Image
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from compliantvla.coach.base import PHASES, Advice, CoachInput, ImpedanceRange, Phase
+from compliantvla.coach.base import PHASES, Advice, CoachInput, Phase
 from compliantvla.coach.prompts import PromptTemplate, load_prompt
+from compliantvla.formats import COACH_MODES, ImpedanceRange
 
 logger = logging.getLogger(__name__)
 
-MODES: frozenset[str] = frozenset({"two_step", "combined"})
+MODES: frozenset[str] = frozenset(COACH_MODES)
 DETAILS: frozenset[str] = frozenset({"low", "high", "auto"})
 IMAGE_KEYS: tuple[str, ...] = ("wrist", "overview")  # sent in this order
 DEFAULT_DAMPING_FRACTION = 0.15  # D = 0.15 K when the model gives no D

@@ -58,9 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from compliantvla.coach.base import ImpedanceRange
-from compliantvla.controller import RobotState
-from compliantvla.envs.base import Observation, TaskSpec
+from compliantvla.formats import ImpedanceRange, Observation, RobotState, TaskSpec
 from compliantvla.rotations import quat_xyzw_to_axis_angle
 
 SETTLE_STEPS = 10

@@ -55,10 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from compliantvla.coach.base import ImpedanceRange
-from compliantvla.controller import RobotState
-from compliantvla.envs.base import Observation, TaskSpec
-from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
+from compliantvla.formats import ImpedanceRange, Observation, RobotState, TaskSpec, row_deltas
 from compliantvla.rotations import mat_to_rotvec, rotvec_to_xyz_euler
 
 # SAPIEN's pinocchio wrapper (mass matrix, Coriolis: called every tick) and ManiSkill's agent emit
@@ -435,11 +432,12 @@ class ManiSkillEnv:
     def ms_action(self, action: np.ndarray) -> np.ndarray:
         """Our action row -> pd_ee_delta_pose's normalised action (see the module docstring)."""
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        delta_pos_m, delta_rotvec_rad = row_deltas(a)
         out = np.empty(7)
-        out[:3] = a[:3] * POSITION_SCALE_M / MS_POS_SCALE_M
+        out[:3] = delta_pos_m / MS_POS_SCALE_M
         # measured: pd_ee_delta_pose (root_aligned_body_rotation) turns the TCP by the inverse of
         # its Euler delta's matrix in the base frame, so it is given the Euler angles of R(-rv)
-        out[3:6] = rotvec_to_xyz_euler(-a[3:6] * ROTATION_SCALE_RAD) / MS_ROT_SCALE_RAD
+        out[3:6] = rotvec_to_xyz_euler(-delta_rotvec_rad) / MS_ROT_SCALE_RAD
         out[6] = -a[6]
         return np.clip(out, -1.0, 1.0)
 

@@ -34,9 +34,9 @@ from typing import Any
 
 import numpy as np
 
-STAGES: tuple[str, ...] = ("baseline", "adaptor")
-# SPEC.md section 3 names the first four; protocol.py adds "task_failure" (the task's own failure rule).
-OUTCOMES: tuple[str, ...] = ("success", "force_violation", "timeout", "error", "task_failure")
+# The stage and outcome names (formats.Stage, formats.Outcome): SPEC.md section 3 names the first four
+# outcomes; protocol.py adds "task_failure" (the task's own failure rule).
+from compliantvla.formats import OUTCOMES, STAGES
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

@@ -20,15 +20,24 @@ from typing import Any
 import numpy as np
 
 from compliantvla.adaptor import Adaptor, AdaptorConfig
-from compliantvla.coach.base import Coach, CoachInput, ImpedanceRange
+from compliantvla.coach.base import Coach, CoachInput
 from compliantvla.envs.base import Env
-from compliantvla.policies.base import Policy, PolicyError
+from compliantvla.formats import (
+    OUTCOMES,
+    STAGES,
+    VIOLATION_RATES,
+    ImpedanceRange,
+    Outcome,
+    PolicyError,
+    Stage,
+    check_choice,
+)
+from compliantvla.policies.base import Policy
 from compliantvla.policies.chunking import ChunkExecutor, ChunkingConfig
 from compliantvla.rotations import mat_to_rotvec
 from compliantvla.safety import ForceMonitor
 
-STAGES = ("baseline", "adaptor")
-OUTCOMES = ("success", "force_violation", "timeout", "error", "task_failure")
+__all__ = ["OUTCOMES", "STAGES", "ProtocolConfig", "run_episode", "stiffness_by_phase"]
 
 
 @dataclass(frozen=True)
@@ -37,7 +46,8 @@ class ProtocolConfig:
 
     force_limit_n: float = 30.0
     consecutive_violations: int = 3
-    violation_rate: str = "env"  # "env" (default, the env step rate) or "physics" (every tick)
+    # formats.VIOLATION_RATES: "env" (default, the env step rate) or "physics" (every tick)
+    violation_rate: str = "env"
     replan_steps: int = 5
     # chunk execution (policies/chunking.py): None = replan_steps; 0 = synchronous. In-process
     # policies (is_local) always run synchronously.
@@ -53,6 +63,9 @@ class ProtocolConfig:
     # (min, max) [N/m]: the coach's impedance range instead of the task's (e.g. the paper's
     # real-world ranges, R1 800-1000, R2 400-600); None: the task's
     impedance_range_n_per_m: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        check_choice("ProtocolConfig.violation_rate", self.violation_rate, VIOLATION_RATES)
 
 
 def _trace_buffers(n: int) -> dict[str, Any]:
@@ -102,7 +115,7 @@ def run_episode(
     max_steps = cfg.max_env_steps or task.max_env_steps
     env_mon = ForceMonitor(cfg.force_limit_n, cfg.consecutive_violations)
     phys_mon = ForceMonitor(cfg.force_limit_n, cfg.consecutive_violations)
-    decisive = phys_mon if cfg.violation_rate == "physics" else env_mon
+    decisive = phys_mon if cfg.violation_rate == "physics" else env_mon  # validated: "env" otherwise
     trace = _trace_buffers(max_steps)
     frames: dict[str, list] = {"time_s": [], "wrist": [], "overview": []}
     wall0 = time.perf_counter()
@@ -134,7 +147,7 @@ def run_episode(
             extra={"motion_axis_role": task.motion_axis_role, "task_id": task.task_id},
         )
 
-    if stage == "adaptor":
+    if stage == Stage.ADAPTOR:
         adaptor_cfg = cfg.adaptor.for_task(task)
         if not cfg.realtime:  # the sim is paused between env steps: offline coaches run in lockstep
             adaptor_cfg = replace(adaptor_cfg, coach_lockstep_s=cfg.coach_lockstep_s)
@@ -142,7 +155,7 @@ def run_episode(
         adaptor.reset(env.robot_state(), coach_input)
 
     base_k = getattr(env, "baseline_gains", None)
-    outcome, reason = "timeout", f"no success within {max_steps} env steps"
+    outcome, reason = Outcome.TIMEOUT, f"no success within {max_steps} env steps"
     steps = 0
 
     def observe() -> Any:
@@ -158,7 +171,7 @@ def run_episode(
                 if lag > 0:
                     time.sleep(lag)
             action = executor.next_action(observe)
-            if stage == "baseline":
+            if stage == Stage.BASELINE:
                 wrenches = env.step_baseline(action)
                 phys_mon.update_many(wrenches)
             else:
@@ -207,22 +220,22 @@ def run_episode(
                     frames["wrist"].append(imgs["wrist"])
                     frames["overview"].append(imgs["overview"])
             if decisive.tripped:
-                outcome = "force_violation"
+                outcome = Outcome.FORCE_VIOLATION
                 reason = (
                     f"|F| > {cfg.force_limit_n:.0f} N for {cfg.consecutive_violations} consecutive samples"
                 )
                 break
             if env.success():
-                outcome, reason = "success", ""
+                outcome, reason = Outcome.SUCCESS, ""
                 break
             fail = env.failure()
             if fail:
-                outcome, reason = "task_failure", fail
+                outcome, reason = Outcome.TASK_FAILURE, fail
                 break
     except PolicyError as err:
-        outcome, reason = "error", f"policy: {err}"
+        outcome, reason = Outcome.ERROR, f"policy: {err}"
     except Exception as err:  # a run never crashes the evaluation; the reason is recorded
-        outcome, reason = "error", f"{type(err).__name__}: {err}"
+        outcome, reason = Outcome.ERROR, f"{type(err).__name__}: {err}"
     finally:
         chunk_stats = executor.summary(steps)  # before close(): that may wait for a late reply
         executor.close()
@@ -233,7 +246,7 @@ def run_episode(
         "task": task.task_id,
         "stage": stage,
         "seed": int(seed),
-        "outcome": outcome,
+        "outcome": outcome.value,  # a plain str in the record
         "reason": reason,
         "peak_force_n": env_mon.peak_force_n.tolist(),
         "peak_force_physics_n": phys_mon.peak_force_n.tolist(),
@@ -245,7 +258,7 @@ def run_episode(
         "invalid_force_samples": env_mon.invalid_samples,
         "mean_contact_force_n": env_mon.mean_contact_force_n,
         "steps": steps,
-        "time_to_success_s": float(trace["time_s"][-1]) if outcome == "success" and steps else None,
+        "time_to_success_s": float(trace["time_s"][-1]) if outcome is Outcome.SUCCESS and steps else None,
         "wall_s": time.perf_counter() - wall0,
         "policy": getattr(policy, "name", type(policy).__name__),
         "coach": adaptor.coach.name if adaptor else "none",

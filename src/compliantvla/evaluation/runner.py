@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from compliantvla.coach.factory import CoachSpec, build_coach
-from compliantvla.evaluation.protocol import STAGES, ProtocolConfig, run_episode
+from compliantvla.evaluation.protocol import ProtocolConfig, run_episode
+from compliantvla.formats import STAGES
 from compliantvla.policies.factory import PolicySpec, make_policy
 
 

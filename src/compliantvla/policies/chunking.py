@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from compliantvla.policies.base import ActionChunk
+from compliantvla.formats import ActionChunk
 
 
 @dataclass(frozen=True)

@@ -34,9 +34,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from compliantvla.envs.base import Observation
+from compliantvla.formats import ActionChunk, Observation, PolicyError, validate_actions
 from compliantvla.policies import msgpack_numpy
-from compliantvla.policies.base import ActionChunk, PolicyError, validate_actions
 
 logger = logging.getLogger(__name__)
 

@@ -54,12 +54,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from compliantvla.envs.base import Observation
-from compliantvla.policies.base import (
+from compliantvla.formats import (
     ACTION_DIM,
     POSITION_SCALE_M,
     ROTATION_SCALE_RAD,
     ActionChunk,
+    Observation,
     PolicyError,
 )
 from compliantvla.rotations import mat_to_rotvec

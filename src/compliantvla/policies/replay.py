@@ -32,7 +32,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from compliantvla.policies.base import ActionChunk, PolicyError, validate_actions
+from compliantvla.formats import ActionChunk, PolicyError, validate_actions
 
 REPLAY_FORMAT = "compliantvla-replay"
 REPLAY_VERSION = 1

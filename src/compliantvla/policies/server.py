@@ -32,8 +32,8 @@ import time
 import traceback
 from typing import Any
 
+from compliantvla.formats import ActionChunk
 from compliantvla.policies import msgpack_numpy
-from compliantvla.policies.base import ActionChunk
 from compliantvla.policies.openpi import DEFAULT_MAX_FRAME_BYTES
 from compliantvla.policies.replay import ReplayPolicy
 

@@ -12,9 +12,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from compliantvla.coach.base import ImpedanceRange
-from compliantvla.envs.base import TaskSpec
 from compliantvla.envs.mujoco.scene import TABLE_TOP_Z_M, FrankaScene
+from compliantvla.formats import ImpedanceRange, TaskSpec
 
 BOX_HALF_M = np.array([0.06, 0.06, 0.05])
 BOX_MASS_KG = 3.0

@@ -12,9 +12,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from compliantvla.coach.base import ImpedanceRange
-from compliantvla.envs.base import TaskSpec
 from compliantvla.envs.mujoco.scene import TABLE_TOP_Z_M, FrankaScene
+from compliantvla.formats import ImpedanceRange, TaskSpec
 
 BOARD_HALF_M = np.array([0.2, 0.15, 0.005])
 MARK_CELLS = (12, 4)  # patches along x, y

@@ -19,16 +19,15 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from compliantvla.controller import Gains, ImpedanceController, RobotState
-from compliantvla.envs.base import Observation, TaskSpec
+from compliantvla.controller import Gains, ImpedanceController
 from compliantvla.envs.mujoco.robot import (
     ARM_JOINTS,
     GRIPPER_OPEN_CTRL,
     HOME_Q_RAD,
     franka_spec,
 )
-from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
-from compliantvla.rotations import mat_to_rotvec, rotvec_to_mat
+from compliantvla.formats import Observation, RobotState, TaskSpec, row_to_target
+from compliantvla.rotations import mat_to_rotvec
 
 TABLE_TOP_Z_M = 0.0
 IMAGE_SIZE_PX = 224
@@ -249,9 +248,7 @@ class FrankaScene:
     def action_target(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The Cartesian target of one action row, relative to the current TCP pose (OSC convention)."""
         s = self.robot_state()
-        pos = s.tcp_pos_base_m + POSITION_SCALE_M * np.clip(action[:3], -1, 1)
-        rot = rotvec_to_mat(ROTATION_SCALE_RAD * np.clip(action[3:6], -1, 1)) @ s.tcp_rot_base
-        return pos, rot
+        return row_to_target(s.tcp_pos_base_m, s.tcp_rot_base, action)
 
     def step_baseline(self, action: np.ndarray) -> np.ndarray:
         """One env step tracked by the stiff fixed impedance; returns (ticks, 6) wrenches."""

@@ -31,7 +31,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD, ActionChunk
+from compliantvla.formats import POSITION_SCALE_M, ROTATION_SCALE_RAD, ActionChunk
 from compliantvla.rotations import orientation_error
 
 

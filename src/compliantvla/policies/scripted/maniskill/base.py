@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD, ActionChunk
+from compliantvla.formats import POSITION_SCALE_M, ROTATION_SCALE_RAD, ActionChunk
 from compliantvla.policies.scripted.base import ScriptedPolicy, Waypoint
 from compliantvla.rotations import orientation_error, rotvec_to_mat
 
