@@ -18,7 +18,7 @@ re-exported here for code that imported it from this module.
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -30,28 +30,77 @@ from compliantvla.formats import (  # noqa: F401  (re-exported)
 )
 
 
+class FixedGains(Protocol):
+    """The fixed Cartesian gains of a baseline controller that has them in N/m (our MuJoCo scenes)."""
+
+    stiffness_n_per_m: float
+    damping_ns_per_m: float
+
+
 @runtime_checkable
 class Env(Protocol):
+    """Everything the evaluation loop (``evaluation/protocol.py``, ``evaluation/drill.py``,
+    ``evaluation/runner.py``) reads from or calls on an env; every backend implements all of it.
+
+    Per episode: ``reset``, then per env step either ``step_baseline`` (stage baseline) or
+    ``ticks_per_step`` x (``robot_state``, ``apply``, ``tick``) followed by ``end_step`` (stage
+    adaptor); after each env step ``robot_state``, ``success``, ``failure``; at the end
+    ``task_metrics``; ``close`` when the env is no longer needed.
+    """
+
     task: TaskSpec
+    # The baseline controller's N/m gains, traced in the baseline stage; None where the benchmark's
+    # controller has none (LIBERO's Lambda-scaled OSC, ManiSkill's joint PD behind pd_ee_delta_pose).
+    baseline_gains: FixedGains | None
 
-    def reset(self, seed: int) -> Observation: ...
+    def reset(self, seed: int) -> Observation:
+        """Start the episode ``seed`` (the same seed gives the same initial state); returns its first
+        observation (without images)."""
+        ...
 
-    def observe(self, images: bool = False) -> Observation: ...
+    def observe(self, images: bool = False) -> Observation:
+        """The observation now; camera images (upright, ``formats.Observation``) only with
+        ``images=True`` and an env built to render, else ``images`` is empty."""
+        ...
 
-    def success(self) -> bool: ...
+    def render(self) -> dict[str, np.ndarray]:
+        """``"wrist"`` and ``"overview"`` RGB images of the current state (HxWx3 uint8, upright), for
+        the coach and episode recordings; {} for an env built without rendering."""
+        ...
+
+    def success(self) -> bool:
+        """Whether the task is accomplished now (ends the episode as ``success``)."""
+        ...
 
     def failure(self) -> str | None:
         """A task-specific failure that ends the episode (e.g. "box tipped"), else None."""
+        ...
+
+    def task_metrics(self) -> dict[str, Any]:
+        """Per-episode extras for the results (plain JSON values; {} when the task has none)."""
         ...
 
     def step_baseline(self, action: np.ndarray) -> np.ndarray:
         """One env step with the benchmark's own controller; returns (ticks, 6) wrist wrenches."""
         ...
 
-    def robot_state(self) -> RobotState: ...
+    def robot_state(self) -> RobotState:
+        """The state at this physics tick, refreshed in place (the same object every call)."""
+        ...
 
-    def apply(self, torque_nm: np.ndarray, gripper: float) -> None: ...
+    def apply(self, torque_nm: np.ndarray, gripper: float) -> None:
+        """Command joint torques [Nm] (7,) and the gripper (-1 open .. +1 closed) for the next tick."""
+        ...
 
-    def tick(self) -> None: ...
+    def tick(self) -> None:
+        """Advance the physics by one tick (``1 / task.physics_hz`` s)."""
+        ...
 
-    def close(self) -> None: ...
+    def end_step(self) -> None:
+        """Bookkeeping after an env step driven through the tick interface (step count, the
+        benchmark's per-step state updates)."""
+        ...
+
+    def close(self) -> None:
+        """Release the simulator (renderers, processes); the env is not used afterwards."""
+        ...

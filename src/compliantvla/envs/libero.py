@@ -101,6 +101,8 @@ class LiberoEnv:
 
     # render() already applies openpi's 180-degree rotation (policies/factory.py reads this)
     images_upright = True
+    # OSC_POSE's gains are Lambda-scaled, not N/m: nothing to trace in the baseline stage
+    baseline_gains: None = None
 
     def __init__(self, task_id: str, render: bool = False) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")

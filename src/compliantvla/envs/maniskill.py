@@ -173,6 +173,9 @@ def _pose_np(pose: Any) -> tuple[np.ndarray, np.ndarray]:
 class ManiSkillEnv:
     """Our ``Env`` protocol on one ManiSkill3 task (see the module docstring for conventions)."""
 
+    # pd_ee_delta_pose tracks with joint PD drives: no Cartesian N/m gains to trace in the baseline
+    baseline_gains: None = None
+
     def __init__(self, task_id: str, render: bool = False) -> None:
         try:
             tdef = MANISKILL_TASKS[task_id]

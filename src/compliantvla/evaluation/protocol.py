@@ -154,7 +154,7 @@ def run_episode(
         adaptor = Adaptor(coach, task.impedance_range, adaptor_cfg)
         adaptor.reset(env.robot_state(), coach_input)
 
-    base_k = getattr(env, "baseline_gains", None)
+    base_k = env.baseline_gains
     outcome, reason = Outcome.TIMEOUT, f"no success within {max_steps} env steps"
     steps = 0
 
@@ -265,8 +265,7 @@ def run_episode(
         "policy_metadata": getattr(policy, "metadata", None),
         **chunk_stats,
     }
-    if hasattr(env, "task_metrics"):
-        record["task_metrics"] = env.task_metrics()
+    record["task_metrics"] = env.task_metrics()
     if adaptor is not None:
         record["coach_stats"] = adaptor.runner.stats.as_dict()
         # one entry per advice the coach runner delivered (coach.runner.AdviceLogEntry); replayable

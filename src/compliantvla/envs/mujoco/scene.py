@@ -157,6 +157,10 @@ class FrankaScene:
         """Simulator state for stand-in policies."""
         return {}
 
+    def task_metrics(self) -> dict:
+        """Per-episode extras for the results (the task's subclass says which; none here)."""
+        return {}
+
     def home_q(self, rng: np.random.Generator) -> np.ndarray:
         return HOME_Q_RAD + rng.normal(0.0, 0.02, 7)
 
