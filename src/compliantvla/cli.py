@@ -16,6 +16,7 @@ import numpy as np
 
 from compliantvla import __version__
 from compliantvla.coach.factory import COACH_KINDS
+from compliantvla.tasks import TASK_IDS
 
 
 def _tasks(text: str) -> tuple[str, ...]:
@@ -237,6 +238,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from compliantvla.evaluation import plots, report
     from compliantvla.evaluation.metrics import paired_differences, summarize
     from compliantvla.evaluation.runner import EvalConfig, load_trace, run_eval, validate_tasks
+    from compliantvla.formats import STAGES, check_choice
 
     tasks = _tasks(args.tasks)
     try:
@@ -245,6 +247,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     stages = _tasks(args.stages)
+    for stage in stages:
+        check_choice("--stages entry", stage, STAGES)
     cfg = EvalConfig(
         tasks=tasks,
         episodes=args.episodes,
@@ -484,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     p = sub.add_parser("eval", help="two-stage evaluation: baseline controller vs. adaptor, paired seeds")
-    p.add_argument("--tasks", default="R1,R2", help="comma-separated task ids")
+    p.add_argument("--tasks", default="R1,R2", help=f"comma-separated task ids ({', '.join(TASK_IDS)})")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seed .. seed+N-1")
     p.add_argument("--stages", default="baseline,adaptor")
@@ -495,7 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("run", help="one episode with its time series, plot and camera frames")
-    p.add_argument("--task", required=True)
+    p.add_argument("--task", required=True, help=f"task id ({', '.join(TASK_IDS)})")
     p.add_argument("--stage", default="adaptor", choices=["baseline", "adaptor"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/episode")

@@ -115,7 +115,10 @@ class LiberoEnv:
         from libero.libero.envs.env_wrapper import ControlEnv
 
         self._mj = mujoco
-        spec = LIBERO_TASKS[task_id]
+        try:
+            spec = LIBERO_TASKS[task_id]
+        except KeyError:
+            raise ValueError(f"unknown LIBERO task {task_id!r}; known: {sorted(LIBERO_TASKS)}") from None
         suite = benchmark.get_benchmark_dict()[spec.suite]()
         bench_task = suite.get_task(spec.index)
         self.init_states = np.asarray(suite.get_task_init_states(spec.index))

@@ -15,10 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
+from compliantvla import tasks
 from compliantvla.coach.factory import CoachSpec, build_coach
+from compliantvla.envs.base import Env
 from compliantvla.evaluation.protocol import ProtocolConfig, run_episode
 from compliantvla.formats import STAGES
 from compliantvla.policies.factory import PolicySpec, make_policy
+from compliantvla.tasks import task_ids
 
 
 @dataclass(frozen=True)
@@ -40,30 +43,14 @@ class EvalConfig:
         return list(range(self.seed, self.seed + self.episodes))
 
 
-# ManiSkill3 task ids (envs/maniskill.py::MANISKILL_TASKS), listed here so that validating a task
-# list does not import ManiSkill/torch.
-MANISKILL_TASK_IDS = ("T1", "T2", "T2b")
-# LIBERO task ids (envs/libero.py::LIBERO_TASKS; that module imports LIBERO only inside the env).
-LIBERO_TASK_IDS = ("T3", "T4", "T5", "T6", "T7", "T8")
+# Each backend's task ids, from the one registry (compliantvla/tasks.py); kept for code that read them here.
+MANISKILL_TASK_IDS = task_ids("maniskill")
+LIBERO_TASK_IDS = task_ids("libero")
 
 
-def make_env(task_id: str, render: bool = False):
-    """The env for a task id (our MuJoCo scenes; LIBERO and ManiSkill plug in here)."""
-    from compliantvla.envs.mujoco.tasks import TASKS
-
-    if task_id in MANISKILL_TASK_IDS:  # ManiSkill3 (T1, T2, T2b): imported only when used
-        from compliantvla.envs.maniskill import ManiSkillEnv
-
-        return ManiSkillEnv(task_id, render=render)
-    if task_id in LIBERO_TASK_IDS:  # LIBERO (T3-T8): imported only when used
-        from compliantvla.envs.libero import LiberoEnv
-
-        return LiberoEnv(task_id, render=render)
-    try:
-        cls = TASKS[task_id]
-    except KeyError:
-        raise ValueError(f"unknown task {task_id!r}; known tasks: {', '.join(sorted(TASKS))}") from None
-    return cls(render=render)
+def make_env(task_id: str, render: bool = False) -> Env:
+    """The env for a task id (``tasks.make_env``: the backend is imported only when used)."""
+    return tasks.make_env(task_id, render=render)
 
 
 def make_coach(spec: str | CoachSpec, task: str | None = None, seed: int | None = None):
@@ -79,15 +66,9 @@ def _coach_needs_images(spec: str | CoachSpec) -> bool:
     return (CoachSpec(kind=spec) if isinstance(spec, str) else spec).needs_images
 
 
-def validate_tasks(tasks: tuple[str, ...]) -> None:
-    from compliantvla.envs.mujoco.tasks import TASKS
-
-    unknown = [
-        t for t in tasks if t not in TASKS and t not in MANISKILL_TASK_IDS and t not in LIBERO_TASK_IDS
-    ]
-    if unknown:
-        known = sorted([*TASKS, *MANISKILL_TASK_IDS, *LIBERO_TASK_IDS])
-        raise ValueError(f"unknown task(s) {', '.join(unknown)}; known tasks: {', '.join(known)}")
+def validate_tasks(task_list: tuple[str, ...]) -> None:
+    """Raise ValueError (``tasks.UnknownTaskError``) naming unknown ids and listing the known ones."""
+    tasks.validate_task_ids(task_list)
 
 
 def _run_block(

@@ -1,8 +1,8 @@
-"""Registry of our own MuJoCo tasks."""
+"""Our own MuJoCo tasks by id, derived from the task registry (``compliantvla/tasks.py``)."""
 
 from __future__ import annotations
 
-from compliantvla.envs.mujoco.r1_push import PushBox
-from compliantvla.envs.mujoco.r2_wipe import WipeBoard
+from compliantvla.envs.mujoco.scene import FrankaScene
+from compliantvla.tasks import load, task_entry, task_ids
 
-TASKS = {"R1": PushBox, "R2": WipeBoard}
+TASKS: dict[str, type[FrankaScene]] = {t: load(task_entry(t).env_factory) for t in task_ids("mujoco")}

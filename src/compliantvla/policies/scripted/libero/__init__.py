@@ -9,12 +9,17 @@ from compliantvla.policies.scripted.libero.t5_open_top_drawer_put_bowl import Op
 from compliantvla.policies.scripted.libero.t6_push_plate_to_stove import PushPlateToStovePolicy
 from compliantvla.policies.scripted.libero.t7_bowl_in_bottom_drawer_close import BowlInBottomDrawerClosePolicy
 from compliantvla.policies.scripted.libero.t8_mug_in_microwave_close import MugInMicrowavePolicy
+from compliantvla.tasks import stand_in_class, task_ids
 
-LIBERO_STAND_INS: dict[str, type[ScriptedPolicy]] = {
-    "T3": BowlDrawerToPlatePolicy,
-    "T4": OpenMiddleDrawerPolicy,
-    "T5": OpenTopDrawerPutBowlPolicy,
-    "T6": PushPlateToStovePolicy,
-    "T7": BowlInBottomDrawerClosePolicy,
-    "T8": MugInMicrowavePolicy,
-}
+__all__ = [
+    "LIBERO_STAND_INS",
+    "BowlDrawerToPlatePolicy",
+    "BowlInBottomDrawerClosePolicy",
+    "MugInMicrowavePolicy",
+    "OpenMiddleDrawerPolicy",
+    "OpenTopDrawerPutBowlPolicy",
+    "PushPlateToStovePolicy",
+]
+
+# the task registry's LIBERO stand-ins (compliantvla/tasks.py), by id
+LIBERO_STAND_INS: dict[str, type[ScriptedPolicy]] = {t: stand_in_class(t) for t in task_ids("libero")}
