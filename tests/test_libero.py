@@ -232,19 +232,26 @@ def test_t4_stand_in_clean_success_rate(t4_env) -> None:
 
 
 def test_openpi_client_does_not_rotate_the_libero_envs_upright_images() -> None:
-    """envs/libero.py rotates robosuite's renders itself; the openpi adapter must not do it twice."""
+    """envs/libero.py rotates robosuite's renders itself; the openpi and OFT adapters must not do it
+    twice, neither built by the CLI's factory nor built directly with their defaults."""
     from types import SimpleNamespace
 
-    from compliantvla.envs.base import TaskSpec
-    from compliantvla.envs.libero import LiberoEnv
+    from compliantvla.formats import TaskSpec
     from compliantvla.policies.factory import PolicySpec, make_policy
+    from compliantvla.policies.openpi import OpenPIClient, libero_obs_to_openpi
+    from compliantvla.policies.openvla_oft import OpenVLAOFTClient, libero_obs_to_oft
 
     task = TaskSpec("T4", "x", 300, 20.0, 500.0, None, benchmark="libero")  # type: ignore[arg-type]
-    ours = make_policy(PolicySpec(kind="openpi"), "T4", env=SimpleNamespace(task=task, images_upright=True))
-    raw = make_policy(PolicySpec(kind="openpi"), "T4", env=SimpleNamespace(task=task))
-    assert LiberoEnv.images_upright is True
-    assert ours.obs_adapter.keywords["rotate_180"] is False
-    assert raw.obs_adapter.keywords["rotate_180"] is True
+    env = SimpleNamespace(task=task)
+    openpi = make_policy(PolicySpec(kind="openpi"), "T4", env=env)
+    oft = make_policy(PolicySpec(kind="openvla-oft"), "T4", env=env)
+    assert openpi.obs_adapter is libero_obs_to_openpi is OpenPIClient(connect=False).obs_adapter
+    assert oft.obs_adapter is libero_obs_to_oft is OpenVLAOFTClient(connect=False).obs_adapter
+    upright = np.zeros((224, 224, 3), dtype=np.uint8)
+    upright[0, 0] = 255  # top-left marker
+    obs = SimpleNamespace(images={"overview": upright, "wrist": upright}, state=np.zeros(8), instruction="x")
+    assert openpi.obs_adapter(obs)["observation/image"][0, 0, 0] == 255
+    assert oft.obs_adapter(obs)["full_image"][0, 0, 0] == 255
 
 
 def test_openpi_observation_parity_with_openpis_own_libero_example(tmp_path) -> None:

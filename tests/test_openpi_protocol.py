@@ -297,8 +297,9 @@ def test_libero_adapter_matches_openpi_image_preprocessing() -> None:
     rng = np.random.default_rng(2)
     overview = rng.integers(0, 256, (256, 256, 3), dtype=np.uint8)  # LIBERO render size
     wrist = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)  # non-square: padded
-    out = libero_obs_to_openpi(make_observation(overview=overview, wrist=wrist))
-    # openpi examples/libero/main.py: rotate 180 degrees, then resize_with_pad to 224
+    # raw robosuite renders, as openpi's examples/libero/main.py receives them: it rotates them by
+    # 180 degrees, then resize_with_pad to 224
+    out = libero_obs_to_openpi(make_observation(overview=overview, wrist=wrist), rotate_180=True)
     expected_overview = image_tools.resize_with_pad(np.ascontiguousarray(overview[::-1, ::-1]), 224, 224)
     expected_wrist = image_tools.resize_with_pad(np.ascontiguousarray(wrist[::-1, ::-1]), 224, 224)
     np.testing.assert_array_equal(out["observation/image"], expected_overview)
@@ -308,18 +309,56 @@ def test_libero_adapter_matches_openpi_image_preprocessing() -> None:
 def test_libero_adapter_layout_and_checks() -> None:
     upright = np.zeros((224, 224, 3), dtype=np.uint8)
     upright[0, 0] = 255  # top-left marker
-    out = libero_obs_to_openpi(make_observation(overview=upright, wrist=upright.astype(np.float32) / 255.0))
+    obs = make_observation(overview=upright, wrist=upright.astype(np.float32) / 255.0)
+    out = libero_obs_to_openpi(obs, rotate_180=True)
     assert out["observation/image"][-1, -1, 0] == 255 and out["observation/image"][0, 0, 0] == 0  # rotated
     assert (
         out["observation/wrist_image"].dtype == np.uint8 and out["observation/wrist_image"][-1, -1, 0] == 255
     )
-    kept = libero_obs_to_openpi(
-        make_observation(overview=upright, wrist=upright), rotate_180=False, prompt="p"
-    )
+    kept = libero_obs_to_openpi(obs, prompt="p")  # default: Observation images are upright
     np.testing.assert_array_equal(kept["observation/image"], upright)
+    assert (
+        kept["observation/wrist_image"].dtype == np.uint8 and kept["observation/wrist_image"][0, 0, 0] == 255
+    )
     assert kept["prompt"] == "p" and kept["observation/state"].shape == (8,)
     with pytest.raises(ValueError, match="wrist"):
         libero_obs_to_openpi(make_observation(overview=upright))
+
+
+def test_library_client_sends_what_the_cli_path_sends_for_a_libero_observation() -> None:
+    """A library user's ``OpenPIClient`` with its defaults and the CLI's ``--policy openpi`` (the
+    factory, given a LIBERO env) send the same request for the same LIBERO observation: the upright
+    images resized, not rotated a second time (what the CLI sent before the defaults changed)."""
+    from types import SimpleNamespace
+
+    from compliantvla.formats import ImpedanceRange, TaskSpec
+    from compliantvla.policies.factory import PolicySpec, make_policy
+
+    rng = np.random.default_rng(3)
+    overview = rng.integers(0, 256, (256, 256, 3), dtype=np.uint8)  # LIBERO's render size, upright
+    wrist = rng.integers(0, 256, (256, 256, 3), dtype=np.uint8)
+    obs = make_observation(overview=overview, wrist=wrist)
+    task = TaskSpec(
+        "T3", obs.instruction, 220, 20.0, 500.0, ImpedanceRange(300.0, 1500.0), benchmark="libero"
+    )
+    policy = EchoPolicy()
+    with PolicyServer(policy, port=0) as server:
+        with OpenPIClient(port=server.port, **FAST) as library_client:
+            library_client.infer(obs)
+        cli_client = make_policy(
+            PolicySpec(kind="openpi", port=server.port), "T3", env=SimpleNamespace(task=task)
+        )
+        cli_client.reset(0)
+        cli_client.infer(obs)
+        cli_client.close()
+    sent_by_library, sent_by_cli = policy.requests
+    assert_same(sent_by_cli, sent_by_library)
+    np.testing.assert_array_equal(
+        sent_by_library["observation/image"], openpi_mod.resize_with_pad(overview, 224, 224)
+    )
+    np.testing.assert_array_equal(
+        sent_by_library["observation/wrist_image"], openpi_mod.resize_with_pad(wrist, 224, 224)
+    )
 
 
 # --- (c) error paths -----------------------------------------------------------------------------

@@ -199,13 +199,17 @@ def test_libero_observation_mapping() -> None:
     obs = make_observation()
     body = libero_obs_to_oft(obs)
     assert set(body) == {"full_image", "wrist_image", "state"}
-    # rotated 180 degrees like OFT's get_libero_image, not resized (the server resizes as in training)
-    np.testing.assert_array_equal(body["full_image"], obs.images["overview"][::-1, ::-1])
-    np.testing.assert_array_equal(body["wrist_image"], obs.images["wrist"][::-1, ::-1])
+    # Observation images are upright (what OFT's get_libero_image makes of robosuite's renders):
+    # sent as they are, not resized (the server resizes as in training)
+    np.testing.assert_array_equal(body["full_image"], obs.images["overview"])
+    np.testing.assert_array_equal(body["wrist_image"], obs.images["wrist"])
     assert body["full_image"].dtype == np.uint8 and body["full_image"].flags["C_CONTIGUOUS"]
     np.testing.assert_array_equal(body["state"], obs.state)
-    kept = libero_obs_to_oft(obs, rotate_180=False)
-    np.testing.assert_array_equal(kept["full_image"], obs.images["overview"])
+    # raw robosuite renders (upside down): rotated 180 degrees like OFT's get_libero_image
+    raw = libero_obs_to_oft(obs, rotate_180=True)
+    np.testing.assert_array_equal(raw["full_image"], obs.images["overview"][::-1, ::-1])
+    np.testing.assert_array_equal(raw["wrist_image"], obs.images["wrist"][::-1, ::-1])
+    assert raw["full_image"].flags["C_CONTIGUOUS"]
     obs.images.pop("wrist")
     with pytest.raises(ValueError, match="wrist"):
         libero_obs_to_oft(obs)
@@ -234,7 +238,7 @@ def test_client_round_trip(real_codec: bool) -> None:
         payload = server.payloads[-1]
         assert set(payload) == {"full_image", "wrist_image", "state", "instruction"}
         assert payload["instruction"] == obs.instruction
-        np.testing.assert_array_equal(payload["full_image"], obs.images["overview"][::-1, ::-1])
+        np.testing.assert_array_equal(payload["full_image"], obs.images["overview"])  # upright as is
         np.testing.assert_array_equal(payload["state"], obs.state)
         assert chunk.actions.shape == (8, 7) and chunk.actions.dtype == np.float64
         np.testing.assert_allclose(chunk.actions[0, :6], np.float32([0.1, -0.2, 0.3, 0.0, 0.05, -0.05]))
@@ -311,9 +315,7 @@ def test_episode_through_the_protocol_and_server_going_away() -> None:
     env = WipeBoard(render=True)
     try:
         with FakeOFTServer(reply=lambda p: oft_reply(gripper=1.0)) as server:
-            client = OpenVLAOFTClient(
-                port=server.port, obs_adapter=lambda o: libero_obs_to_oft(o, rotate_180=False), **FAST
-            )
+            client = OpenVLAOFTClient(port=server.port, **FAST)
             cfg = ProtocolConfig(max_env_steps=12, replan_steps=8, lookahead_steps=4)
             record, trace, _ = run_episode(env, client, "baseline", 0, None, cfg)
             assert record["outcome"] == "timeout", record["reason"]

@@ -99,8 +99,6 @@ LIBERO_TASKS: dict[str, LiberoTask] = {
 class LiberoEnv:
     """A LIBERO task behind the ``Env`` protocol (see the module docstring)."""
 
-    # render() already applies openpi's 180-degree rotation (policies/factory.py reads this)
-    images_upright = True
     # OSC_POSE's gains are Lambda-scaled, not N/m: nothing to trace in the baseline stage
     baseline_gains: None = None
 

@@ -14,14 +14,14 @@ results). :func:`make_policy` turns it into a :class:`~compliantvla.policies.bas
 | ``rdt``       | ``RDTClient``: ``compliantvla serve --policy compliantvla.policies.rdt:from_env`` | 8000 |
 
 Network clients connect lazily (at the episode's ``reset``), so a server that is not up ends
-that episode as ``error`` with the client's message instead of crashing the run. Images are
-rotated by 180 degrees only for LIBERO tasks (robosuite renders upside down; our MuJoCo scenes
-render upright).
+that episode as ``error`` with the client's message instead of crashing the run. The clients run
+with their default observation adapters: ``Observation`` images are upright on every backend
+(``envs/libero.py`` rotates robosuite's renders), so a policy built here sends what one built
+directly in Python sends.
 """
 
 from __future__ import annotations
 
-import functools
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -98,8 +98,8 @@ def _api_key(spec: PolicySpec) -> str | None:
 
 
 def make_policy(spec: PolicySpec, task_id: str, severity: float = 1.0, env: Any = None) -> Any:
-    """The policy ``spec`` names for ``task_id`` (``env``: the worker's env, for image orientation
-    and, for RDT, the robot's forward kinematics)."""
+    """The policy ``spec`` names for ``task_id`` (``env``: the worker's env, for RDT's forward
+    kinematics)."""
     if spec.kind == "scripted":
         from compliantvla.policies.scripted.registry import stand_in
 
@@ -109,32 +109,25 @@ def make_policy(spec: PolicySpec, task_id: str, severity: float = 1.0, env: Any 
 
         assert spec.replay_path is not None
         return ReplayPolicy.from_file(spec.replay_path)
-    task = getattr(env, "task", None)
-    # LIBERO renders come out upside down; envs/libero.py already rotates them by 180 degrees
-    # (Observation images are upright, envs/base.py), so only an env that says otherwise is rotated
-    upright = getattr(env, "images_upright", False)
-    rotate_180 = getattr(task, "benchmark", "mujoco") == "libero" and not upright
     backoff = {"connect_backoff_s": 0.5, "connect_backoff_max_s": 4.0}
     if spec.kind == "openpi":
-        from compliantvla.policies.openpi import OpenPIClient, libero_obs_to_openpi
+        from compliantvla.policies.openpi import OpenPIClient
 
         return OpenPIClient(
             spec.host,
             spec.resolved_port,
             api_key=_api_key(spec),
-            obs_adapter=functools.partial(libero_obs_to_openpi, rotate_180=rotate_180),
             connect=False,
             connect_tries=spec.connect_tries,
             recv_timeout_s=spec.timeout_s,
             **backoff,
         )
     if spec.kind == "openvla-oft":
-        from compliantvla.policies.openvla_oft import OpenVLAOFTClient, libero_obs_to_oft
+        from compliantvla.policies.openvla_oft import OpenVLAOFTClient
 
         return OpenVLAOFTClient(
             spec.host,
             spec.resolved_port,
-            obs_adapter=functools.partial(libero_obs_to_oft, rotate_180=rotate_180),
             connect=False,
             connect_tries=spec.connect_tries,
             timeout_s=spec.timeout_s,

@@ -99,7 +99,7 @@ def libero_obs_to_openpi(
     obs: Observation,
     *,
     image_size_px: int = LIBERO_IMAGE_SIZE_PX,
-    rotate_180: bool = True,
+    rotate_180: bool = False,
     prompt: str | None = None,
 ) -> dict[str, Any]:
     """Build the observation dict openpi's LIBERO policies (``pi0_libero``, ``pi05_libero``) expect.
@@ -117,10 +117,12 @@ def libero_obs_to_openpi(
 
     Images are HxWx3; float images in [0, 1] are converted to uint8.
 
-    Why ``rotate_180`` (default True): robosuite/LIBERO renders come out upside down (OpenGL
-    origin bottom-left) and openpi's LIBERO training data was stored rotated by 180 degrees, so
-    openpi's example flips both images (``img[::-1, ::-1]``) before sending. Pass ``False`` for
-    images that are already upright (real cameras, or an env that already flips its renders).
+    Why no rotation by default: ``Observation`` images are upright on every backend. robosuite/LIBERO
+    renders come out upside down (OpenGL origin bottom-left) and openpi's LIBERO training data was
+    stored rotated by 180 degrees, i.e. upright; openpi's example flips both raw renders
+    (``img[::-1, ::-1]``) before sending, and ``envs/libero.py`` applies that same flip, so its
+    images go as they are. ``rotate_180=True`` is for images that break the ``Observation``
+    contract (raw robosuite renders from outside our envs).
 
     Why 224 px: Pi0's SigLIP image encoder takes 224x224; openpi's example renders LIBERO at
     256x256 (the training resolution) and resizes with padding on the client, which keeps the
@@ -177,9 +179,10 @@ class OpenPIClient:
     """A :class:`~compliantvla.policies.base.Policy` backed by an openpi websocket policy server.
 
     Connects in the constructor and reads the server's metadata (``.metadata``). ``infer`` accepts
-    an :class:`Observation` (converted by ``obs_adapter``, LIBERO layout by default) or a raw
-    dict that is sent as is, and returns the server's full chunk (``pi0_libero``: 50 rows,
-    ``pi05_libero``: 10 rows; the caller executes the first ``replan_steps``).
+    an :class:`Observation` (converted by ``obs_adapter``, LIBERO layout by default, images sent
+    upright as the Observation holds them: what the CLI sends too) or a raw dict that is sent as
+    is, and returns the server's full chunk (``pi0_libero``: 50 rows, ``pi05_libero``: 10 rows; the
+    caller executes the first ``replan_steps``).
 
     Args:
         host: host name, or a full ``ws://``/``wss://`` URI.

@@ -19,11 +19,14 @@ The server, as ``deploy.py`` defines it (FastAPI + uvicorn, default port 8777, b
 
 The LIBERO mapping, as OpenVLA-OFT's ``experiments/robot/libero/run_libero_eval.py``:
 
-- images: both rotated 180 degrees (``img[::-1, ::-1]``, "to match train preprocessing", as in
-  openpi), uint8 HxWx3. OFT's client then resizes to 224x224 with its training pipeline (JPEG
-  encode/decode + lanczos3 in TensorFlow); the server applies exactly that resize to any image not
-  already 224x224, so we send the rotated images at their native size rather than approximate the
-  TensorFlow resize with PIL (256x256 LIBERO renders: ~0.5 MB per request as base64).
+- images: OFT's eval rotates robosuite's upside-down renders by 180 degrees (``img[::-1, ::-1]``,
+  "to match train preprocessing", as in openpi), which makes them upright: exactly what
+  ``Observation`` images already are (``envs/libero.py`` applies the same flip), so they are sent
+  as they are (``rotate_180=True`` only for raw robosuite renders), uint8 HxWx3. OFT's client then
+  resizes to 224x224 with its training pipeline (JPEG encode/decode + lanczos3 in TensorFlow); the
+  server applies exactly that resize to any image not already 224x224, so we send the images at
+  their native size rather than approximate the TensorFlow resize with PIL (256x256 LIBERO
+  renders: ~0.5 MB per request as base64).
 - ``"state"``: 8 floats, TCP position [m], TCP axis-angle [rad], 2 finger positions [m]: the same
   layout as ``Observation.state``.
 - actions: columns 0-5 are the LIBERO delta action (same scaling as ours: robosuite OSC_POSE, 1.0 =
@@ -58,10 +61,11 @@ OFT_LIBERO_CHUNK = 8
 DEFAULT_MAX_BODY_BYTES = 64 * 1024 * 1024
 
 
-def libero_obs_to_oft(obs: Observation, *, rotate_180: bool = True) -> dict[str, Any]:
+def libero_obs_to_oft(obs: Observation, *, rotate_180: bool = False) -> dict[str, Any]:
     """The request body OpenVLA-OFT's LIBERO checkpoints expect (without ``"instruction"``).
 
-    See the module docstring for why the images are rotated and not resized.
+    See the module docstring for why the upright images are neither rotated nor resized
+    (``rotate_180=True``: for raw robosuite renders, which are upside down).
     """
     missing = [name for name in ("overview", "wrist") if name not in obs.images]
     if missing:
