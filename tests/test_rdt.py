@@ -11,7 +11,7 @@ import pytest
 from compliantvla.controller import orientation_error
 from compliantvla.envs.base import Observation
 from compliantvla.envs.mujoco.robot import HOME_Q_RAD, franka_spec
-from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD, PolicyError
+from compliantvla.formats import PolicyError, row_to_target
 from compliantvla.policies.rdt import (
     RDT_CHUNK_ROWS,
     RDTClient,
@@ -43,11 +43,7 @@ def test_deltas_chain_back_to_the_forward_kinematics_of_each_target(fk) -> None:
     assert rows.shape == (16, 7) and np.all(np.abs(rows[:, :6]) < 1.0)  # no clipping at these speeds
     pos, rot = fk(HOME_Q_RAD)
     for row, target in zip(rows, targets, strict=True):
-        pos = pos + row[:3] * POSITION_SCALE_M
-        angle = np.linalg.norm(row[3:6] * ROTATION_SCALE_RAD)
-        axis = row[3:6] / max(np.linalg.norm(row[3:6]), 1e-12)
-        skew = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-        rot = (np.eye(3) + np.sin(angle) * skew + (1 - np.cos(angle)) * skew @ skew) @ rot  # base frame
+        pos, rot = row_to_target(pos, rot, row)  # executed as every row is (formats.py)
         want_pos, want_rot = fk(target[:7])
         np.testing.assert_allclose(pos, want_pos, atol=1e-9)
         assert np.linalg.norm(orientation_error(want_rot, rot)) < 1e-9
