@@ -4,8 +4,10 @@ A VLA emits end-effector delta chunks; a coach (VLM or the embedded offline coac
 phase and picks an anisotropic Cartesian stiffness; a force-adaptive factor scales it down when
 force rises; a 1 kHz variable impedance controller tracks the VLA's targets with that compliance.
 
-The core (`impedance`, `controller`, `safety`, `adaptor`, `coach.base`, `policies.base`) imports only
-numpy. Simulators are imported inside the backends that need them.
+The core (`formats`, `rotations`, `tasks`, `impedance`, `controller`, `safety`, `adaptor`,
+`coach.base`, `policies.base`) imports only numpy. `formats` holds the data contracts every part
+speaks (envs/ and policies/ import it, not each other). Simulators are imported inside the backends
+that need them.
 """
 
 __version__ = "0.1.0"
