@@ -16,6 +16,7 @@ import numpy as np
 
 from compliantvla import __version__
 from compliantvla.coach.factory import COACH_KINDS
+from compliantvla.formats import STAGES, Stage
 from compliantvla.tasks import TASK_IDS
 
 
@@ -238,7 +239,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from compliantvla.evaluation import plots, report
     from compliantvla.evaluation.metrics import paired_differences, summarize
     from compliantvla.evaluation.runner import EvalConfig, load_trace, run_eval, validate_tasks
-    from compliantvla.formats import STAGES, check_choice
+    from compliantvla.formats import check_choice
 
     tasks = _tasks(args.tasks)
     try:
@@ -260,7 +261,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         protocol=_protocol(args),
         policy=_policy_spec(args),
     )
-    if "adaptor" in stages and args.coach in ("openai", "replay"):
+    if Stage.ADAPTOR in stages and args.coach in ("openai", "replay"):
         from compliantvla.evaluation.runner import make_coach
 
         make_coach(cfg.coach, tasks[0], cfg.seeds[0])  # fail now on a missing key or recording
@@ -336,7 +337,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     spec = _coach_spec(args)
-    coach = make_coach(spec, args.task, args.seed) if args.stage == "adaptor" else None
+    coach = make_coach(spec, args.task, args.seed) if args.stage == Stage.ADAPTOR else None
     render = args.frames_every > 0 or (coach is not None and coach.needs_images)
     env = make_env(args.task, render=render or _policy_spec(args).needs_images)
     try:
@@ -465,9 +466,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     for task in dict.fromkeys(r["task"] for r in res["episodes"]):
         seed = min(r["seed"] for r in res["episodes"] if r["task"] == task)
         traces = {
-            s: load_trace(p)
-            for s in ("baseline", "adaptor")
-            if (p := src / "traces" / f"{task}_{s}_{seed}.npz").exists()
+            s: load_trace(p) for s in STAGES if (p := src / "traces" / f"{task}_{s}_{seed}.npz").exists()
         }
         plots.plot_task_comparison(task, traces, src / "plots" / f"{task}_force_stiffness.png")
     print(src / "plots")
@@ -500,7 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="one episode with its time series, plot and camera frames")
     p.add_argument("--task", required=True, help=f"task id ({', '.join(TASK_IDS)})")
-    p.add_argument("--stage", default="adaptor", choices=["baseline", "adaptor"])
+    p.add_argument("--stage", default=Stage.ADAPTOR.value, choices=list(STAGES))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/episode")
     p.add_argument(

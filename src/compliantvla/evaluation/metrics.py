@@ -36,7 +36,7 @@ import numpy as np
 
 # The stage and outcome names (formats.Stage, formats.Outcome): SPEC.md section 3 names the first four
 # outcomes; protocol.py adds "task_failure" (the task's own failure rule).
-from compliantvla.formats import OUTCOMES, STAGES
+from compliantvla.formats import OUTCOMES, STAGES, Outcome, Stage
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -256,13 +256,13 @@ def paired_differences(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
                     )
                 seen[rec["seed"]] = rec
             by_seed[stage] = seen
-        base, adap = by_seed["baseline"], by_seed["adaptor"]
+        base, adap = by_seed[Stage.BASELINE], by_seed[Stage.ADAPTOR]
         seeds = [s for s in base if s in adap]
         n = len(seeds)
         b_ok = [base[s]["outcome"] == "success" for s in seeds]
         a_ok = [adap[s]["outcome"] == "success" for s in seeds]
-        b_fv = sum(base[s]["outcome"] == "force_violation" for s in seeds)
-        a_fv = sum(adap[s]["outcome"] == "force_violation" for s in seeds)
+        b_fv = sum(base[s]["outcome"] == Outcome.FORCE_VIOLATION for s in seeds)
+        a_fv = sum(adap[s]["outcome"] == Outcome.FORCE_VIOLATION for s in seeds)
         only_a = sum(a and not b for a, b in zip(a_ok, b_ok, strict=True))
         only_b = sum(b and not a for a, b in zip(a_ok, b_ok, strict=True))
 

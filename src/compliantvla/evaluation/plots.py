@@ -37,6 +37,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from compliantvla.evaluation.metrics import wilson_interval
+from compliantvla.formats import STAGES, Stage
 
 FORCE_LIMIT_N = 30.0
 # The coach's phases (coach.base.Phase values), one fixed colour each, light enough to sit behind curves.
@@ -49,7 +50,7 @@ PHASE_COLORS: dict[str, str] = {
 NO_PHASE = frozenset({"", "none", "None"})
 AXIS_COLORS = ("tab:red", "tab:green", "tab:blue")  # x, y, z
 STIFFNESS_STYLES = ("-", "--", "-.")  # x, y, z
-STAGE_COLORS = {"baseline": "#8c8c8c", "adaptor": "#1f77b4"}
+STAGE_COLORS = {Stage.BASELINE.value: "#8c8c8c", Stage.ADAPTOR.value: "#1f77b4"}
 REQUIRED_KEYS = ("time_s", "wrench_n", "stiffness_n_per_m", "phase")
 OPTIONAL_KEYS = ("damping_ns_per_m", "alpha", "ee_pos_m", "target_pos_m")
 
@@ -197,20 +198,22 @@ def plot_task_comparison(
     marked "no trace". The force axes share their y range so the two peaks compare at a glance;
     phase shading is drawn on the adaptor only (the baseline has no coach). Returns the PNG path.
     """
-    unknown = set(traces) - {"baseline", "adaptor"}
+    unknown = set(traces) - set(STAGES)
     if unknown or not traces:
         raise ValueError(f"traces must map 'baseline' and/or 'adaptor' to a trace, got keys {sorted(traces)}")
     fig = Figure(figsize=(12.0, 5.5), layout="constrained")
     axes = fig.subplots(2, 2, sharex="col", sharey="row")
     handles: list[Patch] = []
-    for col, stage in enumerate(("baseline", "adaptor")):
+    for col, stage in enumerate(STAGES):
         ax_f, ax_k = axes[0, col], axes[1, col]
         ax_f.set_title(stage)
         if stage not in traces:
             for ax in (ax_f, ax_k):
                 ax.text(0.5, 0.5, "no trace", ha="center", va="center", transform=ax.transAxes, color="0.4")
             continue
-        handles = _draw_trace(ax_f, ax_k, traces[stage], force_limit_n, shade=(stage == "adaptor")) or handles
+        handles = (
+            _draw_trace(ax_f, ax_k, traces[stage], force_limit_n, shade=(stage == Stage.ADAPTOR)) or handles
+        )
     _set_ylims(axes[0], axes[1], list(traces.values()), force_limit_n)
     if handles:
         fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8, title="phase")
@@ -237,7 +240,7 @@ def plot_outcomes(
     ax_s, ax_v = fig.subplots(2, 1, sharex=True)
     x = np.arange(len(groups), dtype=np.float64)
     width = 0.38
-    for j, stage in enumerate(("baseline", "adaptor")):
+    for j, stage in enumerate(STAGES):
         rows = [by_key.get((t, p, stage)) for t, p in groups]
         present = [i for i, r in enumerate(rows) if r is not None]
         if not present:
@@ -294,7 +297,7 @@ def plot_robustness(
     fig = Figure(figsize=(4.2 * len(tasks), 5.5), layout="constrained")
     axes = np.asarray(fig.subplots(2, len(tasks), sharex=True, squeeze=False))
     for c, task in enumerate(tasks):
-        for stage in ("baseline", "adaptor"):
+        for stage in STAGES:
             sel = sorted(
                 (r for r in rows if r["task"] == task and r["stage"] == stage),
                 key=lambda r: severities[r["policy"]],

@@ -39,6 +39,7 @@ from rich.console import Console
 from rich.table import Table
 
 from compliantvla.evaluation.metrics import paired_differences, summarize
+from compliantvla.formats import Outcome, Stage
 
 RESULTS_JSON = "results.json"
 RESULTS_CSV = "results.csv"
@@ -136,16 +137,16 @@ def print_table(
             str(row["policy"]),
             str(row["stage"]),
             _success_cell(row),
-            _count_cell(row, "force_violation"),
-            _count_cell(row, "timeout"),
+            _count_cell(row, Outcome.FORCE_VIOLATION),
+            _count_cell(row, Outcome.TIMEOUT),
             _count_cell(row, "error"),
         ]
         if task_failures:
-            cells.append(_count_cell(row, "task_failure"))
+            cells.append(_count_cell(row, Outcome.TASK_FAILURE))
         table.add_row(
             *cells,
             "-" if peak is None else f"{peak:.1f}",
-            style="bold" if row["stage"] == "adaptor" else None,
+            style="bold" if row["stage"] == Stage.ADAPTOR else None,
         )
     console.print(table)
     for diff in diffs:

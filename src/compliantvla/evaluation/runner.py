@@ -19,7 +19,7 @@ from compliantvla import tasks
 from compliantvla.coach.factory import CoachSpec, build_coach
 from compliantvla.envs.base import Env
 from compliantvla.evaluation.protocol import ProtocolConfig, run_episode
-from compliantvla.formats import STAGES
+from compliantvla.formats import STAGES, Stage
 from compliantvla.policies.factory import PolicySpec, make_policy
 from compliantvla.tasks import task_ids
 
@@ -82,14 +82,14 @@ def _run_block(
     """Episodes of one (task, stage) on one env instance (built once: LIBERO takes ~5 s)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-    coach_images = stage == "adaptor" and _coach_needs_images(cfg.coach)
+    coach_images = stage == Stage.ADAPTOR and _coach_needs_images(cfg.coach)
     needs_render = cfg.protocol.frame_every_steps > 0 or coach_images or cfg.policy.needs_images
     env = make_env(task, render=needs_render)
     out = []
     try:
         for seed in seeds:
             policy = make_policy(cfg.policy, task, cfg.severity, env)
-            coach = make_coach(cfg.coach, task, seed) if stage == "adaptor" else None
+            coach = make_coach(cfg.coach, task, seed) if stage == Stage.ADAPTOR else None
             record, trace, _ = run_episode(env, policy, stage, seed, coach, cfg.protocol)
             if hasattr(policy, "close"):
                 policy.close()  # network clients: one connection per episode
