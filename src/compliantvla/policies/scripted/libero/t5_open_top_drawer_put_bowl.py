@@ -56,7 +56,7 @@ from compliantvla.policies.scripted.libero.common import (
     rim_grasp_point,
     top_down,
 )
-from compliantvla.rotations import orientation_error
+from compliantvla.rotations import axis_angle_to_mat, orientation_error
 
 HANDLE_GEOM = "wooden_cabinet_1_g18"
 DRAWER_BODY = "wooden_cabinet_1_cabinet_top"
@@ -92,9 +92,7 @@ def pitched(axis: np.ndarray, pitch_rad: float) -> np.ndarray:
     yaw = float(np.arctan2(axis[1], axis[0]) - np.pi / 2)
     k = np.cross(UP, axis)
     k /= np.linalg.norm(k)
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    rot = np.eye(3) + np.sin(pitch_rad) * kx + (1.0 - np.cos(pitch_rad)) * kx @ kx
-    return rot @ top_down(yaw)
+    return axis_angle_to_mat(k, pitch_rad) @ top_down(yaw)
 
 
 @dataclass
