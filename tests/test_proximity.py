@@ -93,7 +93,7 @@ def test_a_diagonal_motion_is_read_along_its_axes_too() -> None:
 
 
 def test_unknown_gate_is_rejected() -> None:
-    with pytest.raises(ValueError, match="approach gate"):
+    with pytest.raises(ValueError, match=r"ApproachConfig\.gate"):
         ApproachConfig(gate="radar")
 
 

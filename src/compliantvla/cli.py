@@ -16,7 +16,8 @@ import numpy as np
 
 from compliantvla import __version__
 from compliantvla.coach.factory import COACH_KINDS
-from compliantvla.motion import APPROACH_GATES
+from compliantvla.formats import APPROACH_GATES, STAGES, Stage
+from compliantvla.tasks import TASK_IDS
 
 
 def _tasks(text: str) -> tuple[str, ...]:
@@ -246,6 +247,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from compliantvla.evaluation import plots, report
     from compliantvla.evaluation.metrics import paired_differences, summarize
     from compliantvla.evaluation.runner import EvalConfig, load_trace, run_eval, validate_tasks
+    from compliantvla.formats import check_choice
 
     tasks = _tasks(args.tasks)
     try:
@@ -254,6 +256,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     stages = _tasks(args.stages)
+    for stage in stages:
+        check_choice("--stages entry", stage, STAGES)
     cfg = EvalConfig(
         tasks=tasks,
         episodes=args.episodes,
@@ -265,7 +269,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         protocol=_protocol(args),
         policy=_policy_spec(args),
     )
-    if "adaptor" in stages and args.coach in ("openai", "replay"):
+    if Stage.ADAPTOR in stages and args.coach in ("openai", "replay"):
         from compliantvla.evaluation.runner import make_coach
 
         make_coach(cfg.coach, tasks[0], cfg.seeds[0])  # fail now on a missing key or recording
@@ -341,7 +345,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     spec = _coach_spec(args)
-    coach = make_coach(spec, args.task, args.seed) if args.stage == "adaptor" else None
+    coach = make_coach(spec, args.task, args.seed) if args.stage == Stage.ADAPTOR else None
     render = args.frames_every > 0 or (coach is not None and coach.needs_images)
     env = make_env(args.task, render=render or _policy_spec(args).needs_images)
     try:
@@ -396,7 +400,8 @@ def _floats(text: str | None, n: tuple[int, ...]) -> np.ndarray | None:
 
 
 def cmd_coach(args: argparse.Namespace) -> int:
-    from compliantvla.coach.base import CoachInput, ImpedanceRange
+    from compliantvla.coach.base import CoachInput
+    from compliantvla.formats import ImpedanceRange
 
     force = _floats(args.force, (3, 6))
     wrench = np.zeros(6)
@@ -469,9 +474,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     for task in dict.fromkeys(r["task"] for r in res["episodes"]):
         seed = min(r["seed"] for r in res["episodes"] if r["task"] == task)
         traces = {
-            s: load_trace(p)
-            for s in ("baseline", "adaptor")
-            if (p := src / "traces" / f"{task}_{s}_{seed}.npz").exists()
+            s: load_trace(p) for s in STAGES if (p := src / "traces" / f"{task}_{s}_{seed}.npz").exists()
         }
         plots.plot_task_comparison(task, traces, src / "plots" / f"{task}_force_stiffness.png")
     print(src / "plots")
@@ -492,7 +495,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     p = sub.add_parser("eval", help="two-stage evaluation: baseline controller vs. adaptor, paired seeds")
-    p.add_argument("--tasks", default="R1,R2", help="comma-separated task ids")
+    p.add_argument("--tasks", default="R1,R2", help=f"comma-separated task ids ({', '.join(TASK_IDS)})")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seed .. seed+N-1")
     p.add_argument("--stages", default="baseline,adaptor")
@@ -503,8 +506,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("run", help="one episode with its time series, plot and camera frames")
-    p.add_argument("--task", required=True)
-    p.add_argument("--stage", default="adaptor", choices=["baseline", "adaptor"])
+    p.add_argument("--task", required=True, help=f"task id ({', '.join(TASK_IDS)})")
+    p.add_argument("--stage", default=Stage.ADAPTOR.value, choices=list(STAGES))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/episode")
     p.add_argument(

@@ -44,7 +44,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compliantvla.controller import orientation_error, rotvec_to_mat
+from compliantvla.formats import APPROACH_GATES, check_choice
+from compliantvla.rotations import orientation_error, rotvec_to_mat
 
 
 @dataclass(frozen=True)
@@ -215,13 +216,9 @@ class ApproachConfig:
     min_sense_speed_m_per_s: float = 0.005  # below this speed there is no direction to look along
 
     def __post_init__(self) -> None:
-        if self.gate not in APPROACH_GATES:
-            raise ValueError(f"approach gate must be one of {APPROACH_GATES}, got {self.gate!r}")
+        check_choice("ApproachConfig.gate", self.gate, APPROACH_GATES)
         if self.braking_decel_m_per_s2 <= 0 or self.proximity_period_s <= 0:
             raise ValueError("braking_decel_m_per_s2 and proximity_period_s must be positive")
-
-
-APPROACH_GATES = ("command", "proximity")
 
 
 class ApproachLimiter:

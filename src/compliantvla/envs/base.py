@@ -11,122 +11,103 @@ An env offers two ways to advance time, one per evaluation stage:
 Frames: positions, rotations and wrenches are in the robot base frame. The wrench is the external
 force [N] and torque [Nm] the environment applies on the end effector at the wrist flange,
 gravity-compensated for the hand (free space reads ~0).
+
+The data an env hands out (``TaskSpec``, ``Observation``, ``RobotState``) lives in ``formats.py``;
+re-exported here for code that imported it from this module.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from compliantvla.coach.base import ImpedanceRange
-from compliantvla.controller import RobotState
+from compliantvla.formats import (  # noqa: F401  (re-exported)
+    ImpedanceRange,
+    Observation,
+    RobotState,
+    TaskSpec,
+)
 
 
-@dataclass(frozen=True)
-class TaskSpec:
-    """What a task is: its id, instruction, time limit and the context a coach may use."""
+class FixedGains(Protocol):
+    """The fixed Cartesian gains of a baseline controller that has them in N/m (our MuJoCo scenes)."""
 
-    task_id: str
-    instruction: str
-    max_env_steps: int
-    control_hz: float
-    physics_hz: float
-    impedance_range: ImpedanceRange
-    benchmark: str = "mujoco"
-    notes: str = ""
-    # How the primary motion axis relates to the task force: "free" (motion is not resisted, e.g.
-    # wiping strokes: lower K along it) or "transmit" (the motion itself must push, e.g. a heavy
-    # box: keep K along it high and let alpha_force bound the force).
-    motion_axis_role: str = "free"
-    # The adaptor's motion model (motion.py, impedance.bandwidth_scale): the stiffness of what
-    # the arm touches, for the first-touch speed bound (ISO/TS 15066: F = v sqrt(k m)), measured per
-    # backend from first-touch peaks (docs/RESULTS.md); and the effective mass the coach's N/m are
-    # meant for (None: no scaling; LIBERO's armature-heavy Panda: scaled to OSC's bandwidth).
-    contact_stiffness_n_per_m: float = 8.0e4  # MuJoCo, measured (scripts/first_touch.py R2)
-    reference_mass_kg: float | None = None
-
-    @property
-    def ticks_per_step(self) -> int:
-        return round(self.physics_hz / self.control_hz)
-
-
-@dataclass
-class Observation:
-    """What a policy and a coach see at one env step.
-
-    Images are upright RGB (row 0 is the top of the picture), HxWx3 uint8, keyed ``"wrist"`` and
-    ``"overview"``; adapters for policies trained on flipped renders (LIBERO) flip them themselves.
-
-    ``state`` is the proprioceptive vector the LIBERO/openpi convention uses: TCP position (3),
-    TCP orientation as axis-angle (3), gripper finger positions (2). ``privileged`` carries
-    simulator state for stand-in policies only; real policies must not read it.
-    """
-
-    step: int
-    time_s: float
-    instruction: str
-    ee_pos_base_m: np.ndarray
-    ee_rot_base: np.ndarray  # (3, 3) rotation matrix base_R_ee
-    gripper_opening_m: float
-    wrench_base_n: np.ndarray
-    state: np.ndarray
-    images: dict[str, np.ndarray] = field(default_factory=dict)
-    privileged: dict[str, Any] = field(default_factory=dict)
-    joint_pos_rad: np.ndarray | None = None  # arm joint positions (RDT-style policies need them)
-
-    @classmethod
-    def from_robot_state(
-        cls,
-        s: RobotState,
-        *,
-        step: int,
-        time_s: float,
-        instruction: str,
-        gripper_opening_m: float,
-        state: np.ndarray,
-        images: dict[str, np.ndarray],
-        privileged: dict[str, Any],
-    ) -> Observation:
-        """An observation whose pose, wrench and joints are copies of ``s`` (backends reuse ``s``)."""
-        return cls(
-            step=step,
-            time_s=time_s,
-            instruction=instruction,
-            ee_pos_base_m=s.tcp_pos_base_m.copy(),
-            ee_rot_base=s.tcp_rot_base.copy(),
-            gripper_opening_m=gripper_opening_m,
-            wrench_base_n=s.wrench_base_n.copy(),
-            state=state,
-            images=images,
-            privileged=privileged,
-            joint_pos_rad=s.q_rad.copy(),
-        )
+    stiffness_n_per_m: float
+    damping_ns_per_m: float
 
 
 @runtime_checkable
 class Env(Protocol):
+    """Everything the evaluation loop (``evaluation/protocol.py``, ``evaluation/drill.py``,
+    ``evaluation/runner.py``) reads from or calls on an env; every backend implements all of it.
+
+    Per episode: ``reset``, then per env step either ``step_baseline`` (stage baseline) or
+    ``ticks_per_step`` x (``robot_state``, ``apply``, ``tick``) followed by ``end_step`` (stage
+    adaptor); after each env step ``robot_state``, ``success``, ``failure``; at the end
+    ``task_metrics``; ``close`` when the env is no longer needed.
+    """
+
     task: TaskSpec
+    # The baseline controller's N/m gains, traced in the baseline stage; None where the benchmark's
+    # controller has none (LIBERO's Lambda-scaled OSC, ManiSkill's joint PD behind pd_ee_delta_pose).
+    baseline_gains: FixedGains | None
 
-    def reset(self, seed: int) -> Observation: ...
+    def reset(self, seed: int) -> Observation:
+        """Start the episode ``seed`` (the same seed gives the same initial state); returns its first
+        observation (without images)."""
+        ...
 
-    def observe(self, images: bool = False) -> Observation: ...
+    def observe(self, images: bool = False) -> Observation:
+        """The observation now; camera images (upright, ``formats.Observation``) only with
+        ``images=True`` and an env built to render, else ``images`` is empty."""
+        ...
 
-    def success(self) -> bool: ...
+    def render(self) -> dict[str, np.ndarray]:
+        """``"wrist"`` and ``"overview"`` RGB images of the current state (HxWx3 uint8, upright), for
+        the coach and episode recordings; {} for an env built without rendering."""
+        ...
+
+    def success(self) -> bool:
+        """Whether the task is accomplished now (ends the episode as ``success``)."""
+        ...
 
     def failure(self) -> str | None:
         """A task-specific failure that ends the episode (e.g. "box tipped"), else None."""
+        ...
+
+    def task_metrics(self) -> dict[str, Any]:
+        """Per-episode extras for the results (plain JSON values; {} when the task has none)."""
         ...
 
     def step_baseline(self, action: np.ndarray) -> np.ndarray:
         """One env step with the benchmark's own controller; returns (ticks, 6) wrist wrenches."""
         ...
 
-    def robot_state(self) -> RobotState: ...
+    def robot_state(self) -> RobotState:
+        """The state at this physics tick, refreshed in place (the same object every call)."""
+        ...
 
-    def apply(self, torque_nm: np.ndarray, gripper: float) -> None: ...
+    def apply(self, torque_nm: np.ndarray, gripper: float) -> None:
+        """Command joint torques [Nm] (7,) and the gripper (-1 open .. +1 closed) for the next tick."""
+        ...
 
-    def tick(self) -> None: ...
+    def tick(self) -> None:
+        """Advance the physics by one tick (``1 / task.physics_hz`` s)."""
+        ...
 
-    def close(self) -> None: ...
+    def end_step(self) -> None:
+        """Bookkeeping after an env step driven through the tick interface (step count, the
+        benchmark's per-step state updates)."""
+        ...
+
+    def proximity_m(self, direction_base: np.ndarray) -> float:
+        """The wrist proximity sensor: the gap [m] from the hand to the next surface along
+        ``direction_base`` (base frame), ``inf`` beyond its range or where the backend has none
+        (MuJoCo scenes and LIBERO: ``envs/proximity.py``; ManiSkill and a real arm without a
+        wrist depth sensor: always ``inf``). Read by the approach limiter's proximity gate."""
+        ...
+
+    def close(self) -> None:
+        """Release the simulator (renderers, processes); the env is not used afterwards."""
+        ...

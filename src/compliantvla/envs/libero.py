@@ -58,10 +58,9 @@ from typing import Any
 
 import numpy as np
 
-from compliantvla.coach.base import ImpedanceRange
-from compliantvla.controller import RobotState
-from compliantvla.envs.base import Observation, TaskSpec
 from compliantvla.envs.proximity import MujocoProximity, subtree_body_ids
+from compliantvla.formats import ImpedanceRange, Observation, RobotState, TaskSpec
+from compliantvla.rotations import quat_xyzw_to_axis_angle
 
 SETTLE_STEPS = 10
 NOOP_ACTION = np.array([0.0] * 6 + [-1.0])
@@ -98,21 +97,11 @@ LIBERO_TASKS: dict[str, LiberoTask] = {
 }
 
 
-def _quat_xyzw_to_axisangle(quat_xyzw: np.ndarray) -> np.ndarray:
-    """robosuite's ``quat2axisangle`` (the one openpi's LIBERO example uses), numpy only."""
-    q = np.array(quat_xyzw, dtype=np.float64)
-    q[3] = np.clip(q[3], -1.0, 1.0)
-    den = np.sqrt(1.0 - q[3] * q[3])
-    if np.isclose(den, 0.0):
-        return np.zeros(3)
-    return (q[:3] * 2.0 * np.arccos(q[3])) / den
-
-
 class LiberoEnv:
     """A LIBERO task behind the ``Env`` protocol (see the module docstring)."""
 
-    # render() already applies openpi's 180-degree rotation (policies/factory.py reads this)
-    images_upright = True
+    # OSC_POSE's gains are Lambda-scaled, not N/m: nothing to trace in the baseline stage
+    baseline_gains: None = None
 
     def __init__(self, task_id: str, render: bool = False) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
@@ -125,7 +114,10 @@ class LiberoEnv:
         from libero.libero.envs.env_wrapper import ControlEnv
 
         self._mj = mujoco
-        spec = LIBERO_TASKS[task_id]
+        try:
+            spec = LIBERO_TASKS[task_id]
+        except KeyError:
+            raise ValueError(f"unknown LIBERO task {task_id!r}; known: {sorted(LIBERO_TASKS)}") from None
         suite = benchmark.get_benchmark_dict()[spec.suite]()
         bench_task = suite.get_task(spec.index)
         self.init_states = np.asarray(suite.get_task_init_states(spec.index))
@@ -351,7 +343,7 @@ class LiberoEnv:
         return np.concatenate(
             [
                 o["robot0_eef_pos"].obs,
-                _quat_xyzw_to_axisangle(o["robot0_eef_quat"].obs),
+                quat_xyzw_to_axis_angle(o["robot0_eef_quat"].obs),
                 o["robot0_gripper_qpos"].obs,
             ]
         )

@@ -48,6 +48,7 @@ on Debian 12 the lavapipe driver from bookworm-backports (``mesa-vulkan-drivers`
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from dataclasses import dataclass
@@ -55,10 +56,8 @@ from typing import Any
 
 import numpy as np
 
-from compliantvla.coach.base import ImpedanceRange
-from compliantvla.controller import RobotState, mat_to_quat, quat_log
-from compliantvla.envs.base import Observation, TaskSpec
-from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
+from compliantvla.formats import ImpedanceRange, Observation, RobotState, TaskSpec, row_deltas
+from compliantvla.rotations import mat_to_rotvec, rotvec_to_xyz_euler
 
 # SAPIEN's pinocchio wrapper (mass matrix, Coriolis: called every tick) and ManiSkill's agent emit
 # numpy-2 / pinocchio deprecation warnings on every call: ~150 per env step, which costs time.
@@ -172,19 +171,11 @@ def _pose_np(pose: Any) -> tuple[np.ndarray, np.ndarray]:
     return t[:3, 3].copy(), t[:3, :3].copy()
 
 
-def rotvec_to_xyz_euler(rotvec_rad: np.ndarray) -> np.ndarray:
-    """Rotation vector -> intrinsic XYZ Euler angles (R = Rx(a) Ry(b) Rz(c)), pd_ee_delta_pose's input."""
-    from compliantvla.controller import rotvec_to_mat
-
-    r = rotvec_to_mat(np.asarray(rotvec_rad, dtype=np.float64))
-    b = np.arcsin(np.clip(r[0, 2], -1.0, 1.0))
-    a = np.arctan2(-r[1, 2], r[2, 2])
-    c = np.arctan2(-r[0, 1], r[0, 0])
-    return np.array([a, b, c])
-
-
 class ManiSkillEnv:
     """Our ``Env`` protocol on one ManiSkill3 task (see the module docstring for conventions)."""
+
+    # pd_ee_delta_pose tracks with joint PD drives: no Cartesian N/m gains to trace in the baseline
+    baseline_gains: None = None
 
     def __init__(self, task_id: str, render: bool = False) -> None:
         try:
@@ -399,6 +390,10 @@ class ManiSkillEnv:
     def end_step(self) -> None:
         self.step_count += 1
 
+    def proximity_m(self, direction_base: np.ndarray) -> float:
+        """No proximity sensor on this backend (SAPIEN ray casts are not wired): always ``inf``."""
+        return math.inf
+
     def _read_wrench(self) -> None:
         """Net contact wrench on hand + fingers (+ the task object while pinched), base frame."""
         contacts = self.u.scene.px.get_contacts()
@@ -445,11 +440,12 @@ class ManiSkillEnv:
     def ms_action(self, action: np.ndarray) -> np.ndarray:
         """Our action row -> pd_ee_delta_pose's normalised action (see the module docstring)."""
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        delta_pos_m, delta_rotvec_rad = row_deltas(a)
         out = np.empty(7)
-        out[:3] = a[:3] * POSITION_SCALE_M / MS_POS_SCALE_M
+        out[:3] = delta_pos_m / MS_POS_SCALE_M
         # measured: pd_ee_delta_pose (root_aligned_body_rotation) turns the TCP by the inverse of
         # its Euler delta's matrix in the base frame, so it is given the Euler angles of R(-rv)
-        out[3:6] = rotvec_to_xyz_euler(-a[3:6] * ROTATION_SCALE_RAD) / MS_ROT_SCALE_RAD
+        out[3:6] = rotvec_to_xyz_euler(-delta_rotvec_rad) / MS_ROT_SCALE_RAD
         out[6] = -a[6]
         return np.clip(out, -1.0, 1.0)
 
@@ -483,7 +479,7 @@ class ManiSkillEnv:
             time_s=self._time_s,
             instruction=self.task.instruction,
             gripper_opening_m=float(fingers.sum()),
-            state=np.concatenate([s.tcp_pos_base_m, quat_log(mat_to_quat(s.tcp_rot_base)), fingers]),
+            state=np.concatenate([s.tcp_pos_base_m, mat_to_rotvec(s.tcp_rot_base), fingers]),
             images=self.render() if images else {},
             privileged=self.privileged(),
         )

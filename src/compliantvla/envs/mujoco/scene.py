@@ -19,15 +19,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from compliantvla.controller import (
-    Gains,
-    ImpedanceController,
-    RobotState,
-    mat_to_quat,
-    quat_log,
-    rotvec_to_mat,
-)
-from compliantvla.envs.base import Observation, TaskSpec
+from compliantvla.controller import Gains, ImpedanceController
 from compliantvla.envs.mujoco.robot import (
     ARM_JOINTS,
     GRIPPER_OPEN_CTRL,
@@ -35,7 +27,8 @@ from compliantvla.envs.mujoco.robot import (
     franka_spec,
 )
 from compliantvla.envs.proximity import MujocoProximity, subtree_body_ids
-from compliantvla.policies.base import POSITION_SCALE_M, ROTATION_SCALE_RAD
+from compliantvla.formats import Observation, RobotState, TaskSpec, row_to_target
+from compliantvla.rotations import mat_to_rotvec
 
 TABLE_TOP_Z_M = 0.0
 IMAGE_SIZE_PX = 224
@@ -174,6 +167,10 @@ class FrankaScene:
         """Simulator state for stand-in policies."""
         return {}
 
+    def task_metrics(self) -> dict:
+        """Per-episode extras for the results (the task's subclass says which; none here)."""
+        return {}
+
     def home_q(self, rng: np.random.Generator) -> np.ndarray:
         return HOME_Q_RAD + rng.normal(0.0, 0.02, 7)
 
@@ -265,9 +262,7 @@ class FrankaScene:
     def action_target(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The Cartesian target of one action row, relative to the current TCP pose (OSC convention)."""
         s = self.robot_state()
-        pos = s.tcp_pos_base_m + POSITION_SCALE_M * np.clip(action[:3], -1, 1)
-        rot = rotvec_to_mat(ROTATION_SCALE_RAD * np.clip(action[3:6], -1, 1)) @ s.tcp_rot_base
-        return pos, rot
+        return row_to_target(s.tcp_pos_base_m, s.tcp_rot_base, action)
 
     def step_baseline(self, action: np.ndarray) -> np.ndarray:
         """One env step tracked by the stiff fixed impedance; returns (ticks, 6) wrenches."""
@@ -295,7 +290,7 @@ class FrankaScene:
 
     def observe(self, images: bool = False) -> Observation:
         s = self.robot_state()
-        rotvec = quat_log(mat_to_quat(s.tcp_rot_base))
+        rotvec = mat_to_rotvec(s.tcp_rot_base)
         fingers = self.data.qpos[self._finger_qpos].copy()
         return Observation.from_robot_state(
             s,
