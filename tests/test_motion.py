@@ -301,7 +301,7 @@ def test_eval_takes_the_papers_range_and_records_it(tmp_path):
 
 
 def test_measurement_scripts_run(tmp_path):
-    """The README's scripts/strict_table.py and scripts/first_touch.py, on one real episode each."""
+    """The README's scripts/strict_table.py, first_touch.py and trip_causes.py on real episodes."""
     import subprocess
     import sys
     from pathlib import Path
@@ -344,3 +344,22 @@ def test_measurement_scripts_run(tmp_path):
     )
     assert touch.returncode == 0, touch.stdout + touch.stderr
     assert "k_contact" in touch.stdout
+    causes = subprocess.run(
+        [
+            sys.executable,
+            str(root / "scripts/trip_causes.py"),
+            *("R2", "0-0", "1", "--approach-limit=proximity"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert causes.returncode == 0, causes.stdout + causes.stderr
+    assert "R2 sev 1: " in causes.stdout and "episodes trip" in causes.stdout
+    subset = subprocess.run(
+        [sys.executable, str(root / "scripts/strict_table.py"), str(out), "--seeds", "5-9"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert subset.returncode == 0 and "| R2 |" not in subset.stdout  # the run's seed 0 filtered out
