@@ -11,3 +11,11 @@ that need them.
 """
 
 __version__ = "0.1.0"
+
+
+def make(task: str = "R2", stage: str = "adaptor", coach: str = "offline", **kwargs):
+    """A gymnasium env for one task and stage (``compliantvla.gym_env.CompliantVLAEnv``): reset(seed),
+    step(action_row); imports gymnasium and the task's simulator only when called."""
+    from compliantvla.gym_env import make as _make
+
+    return _make(task, stage, coach, **kwargs)

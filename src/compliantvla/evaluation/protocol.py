@@ -29,6 +29,7 @@ from compliantvla.formats import (
     ImpedanceRange,
     Outcome,
     PolicyError,
+    RobotState,
     Stage,
     check_choice,
 )
@@ -37,7 +38,7 @@ from compliantvla.policies.chunking import ChunkExecutor, ChunkingConfig
 from compliantvla.rotations import mat_to_rotvec
 from compliantvla.safety import ForceMonitor
 
-__all__ = ["OUTCOMES", "STAGES", "ProtocolConfig", "run_episode", "stiffness_by_phase"]
+__all__ = ["OUTCOMES", "STAGES", "EpisodeStepper", "ProtocolConfig", "run_episode", "stiffness_by_phase"]
 
 
 @dataclass(frozen=True)
@@ -94,44 +95,41 @@ def _trace_buffers(n: int) -> dict[str, Any]:
     }
 
 
-def run_episode(
-    env: Env,
-    policy: Policy,
-    stage: str,
-    seed: int,
-    coach: Coach | None = None,
-    config: ProtocolConfig | None = None,
-) -> tuple[dict, dict, dict]:
-    """Run one episode. Returns (record, trace, frames).
+class EpisodeStepper:
+    """One episode of one stage, an env step at a time: the loop ``run_episode`` and the gymnasium
+    env (``compliantvla.gym_env``) share, so a user stepping rows by hand runs the production path.
 
-    ``record`` is the per-episode results row; ``trace`` holds env-rate time series (see
-    ``_trace_buffers``); ``frames`` the camera images kept every ``frame_every_steps`` steps.
+    ``reset(seed)`` starts the episode (the env, both force monitors, the adaptor in stage adaptor);
+    ``step(row)`` executes one action row (the baseline controller's env step, or the adaptor's
+    ticks with the 1 kHz monitor fed every tick) and feeds the env-rate monitor; ``verdict()`` says
+    whether the episode ended and how (force violation by the decisive rate, success, task failure).
     """
-    if stage not in STAGES:
-        raise ValueError(f"unknown stage {stage!r}; expected one of {STAGES}")
-    cfg = config or ProtocolConfig()
-    task = env.task
-    if cfg.impedance_range_n_per_m is not None:
-        task = replace(task, impedance_range=ImpedanceRange(*cfg.impedance_range_n_per_m))
-    max_steps = cfg.max_env_steps or task.max_env_steps
-    env_mon = ForceMonitor(cfg.force_limit_n, cfg.consecutive_violations)
-    phys_mon = ForceMonitor(cfg.force_limit_n, cfg.consecutive_violations)
-    decisive = phys_mon if cfg.violation_rate == "physics" else env_mon  # validated: "env" otherwise
-    trace = _trace_buffers(max_steps)
-    frames: dict[str, list] = {"time_s": [], "wrist": [], "overview": []}
-    wall0 = time.perf_counter()
 
-    env.reset(seed)
-    executor = ChunkExecutor(
-        policy,
-        ChunkingConfig(
-            replan_steps=cfg.replan_steps, lookahead_steps=cfg.lookahead_steps, blend_steps=cfg.blend_steps
-        ),
-    )
-    adaptor: Adaptor | None = None
-    needs_images = bool(getattr(policy, "needs_images", False))
+    def __init__(
+        self, env: Env, stage: str, coach: Coach | None = None, config: ProtocolConfig | None = None
+    ):
+        if stage not in STAGES:
+            raise ValueError(f"unknown stage {stage!r}; expected one of {STAGES}")
+        self.env = env
+        self.stage = Stage(stage)
+        self.coach = coach
+        self.config = cfg = config or ProtocolConfig()
+        task = env.task
+        if cfg.impedance_range_n_per_m is not None:
+            task = replace(task, impedance_range=ImpedanceRange(*cfg.impedance_range_n_per_m))
+        self.task = task
+        self.max_steps = cfg.max_env_steps or task.max_env_steps
+        self.env_monitor = ForceMonitor(cfg.force_limit_n, cfg.consecutive_violations)
+        self.physics_monitor = ForceMonitor(cfg.force_limit_n, cfg.consecutive_violations)
+        # validated: "env" otherwise
+        self.decisive = self.physics_monitor if cfg.violation_rate == "physics" else self.env_monitor
+        self.adaptor: Adaptor | None = None
+        self._sense = None
+        self.steps = 0
 
-    def coach_input() -> CoachInput:
+    def coach_input(self) -> CoachInput:
+        """What the coach sees now (images only for a coach request that is due)."""
+        env, task, adaptor = self.env, self.task, self.adaptor
         s = env.robot_state()
         # images only for a coach request that is due now: the fallback coach (polled every env step
         # while the coach is silent) never needs them, so they are rendered at the coach's rate
@@ -148,15 +146,93 @@ def run_episode(
             extra={"motion_axis_role": task.motion_axis_role, "task_id": task.task_id},
         )
 
-    if stage == Stage.ADAPTOR:
-        adaptor_cfg = cfg.adaptor.for_task(task)
-        if not cfg.realtime:  # the sim is paused between env steps: offline coaches run in lockstep
-            adaptor_cfg = replace(adaptor_cfg, coach_lockstep_s=cfg.coach_lockstep_s)
-        adaptor = Adaptor(coach, task.impedance_range, adaptor_cfg)
-        adaptor.reset(env.robot_state(), coach_input)
+    def reset(self, seed: int) -> None:
+        """Start the episode ``seed``: the env, both monitors and (stage adaptor) the adaptor."""
+        cfg, env = self.config, self.env
+        env.reset(seed)
+        self.env_monitor.reset()
+        self.physics_monitor.reset()
+        self.steps = 0
+        self.adaptor = None
+        if self.stage == Stage.ADAPTOR:
+            adaptor_cfg = cfg.adaptor.for_task(self.task)
+            if not cfg.realtime:  # the sim is paused between env steps: offline coaches run in lockstep
+                adaptor_cfg = replace(adaptor_cfg, coach_lockstep_s=cfg.coach_lockstep_s)
+            self.adaptor = Adaptor(self.coach, self.task.impedance_range, adaptor_cfg)
+            self.adaptor.reset(env.robot_state(), self.coach_input)
+        # the wrist proximity sensor the approach limiter reads (inf where a backend has none)
+        self._sense = env.proximity_m if self.adaptor is not None else None
 
-    # the wrist proximity sensor the approach limiter reads (inf where a backend has none)
-    sense = env.proximity_m if adaptor is not None else None
+    def step(self, action: np.ndarray) -> RobotState:
+        """Execute one action row (7,) for one env step; returns the robot state after it."""
+        env, adaptor, sense = self.env, self.adaptor, self._sense
+        if adaptor is None:
+            self.physics_monitor.update_many(env.step_baseline(action))
+        else:
+            s = env.robot_state()
+            adaptor.on_env_step(s.time_s, self.coach_input)
+            adaptor.set_action(s, action)
+            phys_mon = self.physics_monitor
+            for _ in range(self.task.ticks_per_step):
+                s = env.robot_state()
+                phys_mon.update(s.wrench_base_n)
+                if sense is not None:
+                    dirs = adaptor.proximity_directions(s)
+                    if dirs is not None:
+                        adaptor.set_proximity([sense(u) for u in dirs], dirs, s.time_s)
+                env.apply(adaptor.tick(s), adaptor.gripper)
+                env.tick()
+            env.end_step()
+        self.steps += 1
+        s = env.robot_state()
+        self.env_monitor.update(s.wrench_base_n)
+        return s
+
+    def verdict(self) -> tuple[Outcome, str] | None:
+        """How the episode ended after the last step (None: it goes on; the step limit is the
+        caller's): a decisive force violation, success, or the task's own failure."""
+        cfg = self.config
+        if self.decisive.tripped:
+            return (
+                Outcome.FORCE_VIOLATION,
+                f"|F| > {cfg.force_limit_n:.0f} N for {cfg.consecutive_violations} consecutive samples",
+            )
+        if self.env.success():
+            return Outcome.SUCCESS, ""
+        fail = self.env.failure()
+        if fail:
+            return Outcome.TASK_FAILURE, fail
+        return None
+
+
+def run_episode(
+    env: Env,
+    policy: Policy,
+    stage: str,
+    seed: int,
+    coach: Coach | None = None,
+    config: ProtocolConfig | None = None,
+) -> tuple[dict, dict, dict]:
+    """Run one episode. Returns (record, trace, frames).
+
+    ``record`` is the per-episode results row; ``trace`` holds env-rate time series (see
+    ``_trace_buffers``); ``frames`` the camera images kept every ``frame_every_steps`` steps.
+    """
+    ep = EpisodeStepper(env, stage, coach, config)
+    cfg, task, max_steps = ep.config, ep.task, ep.max_steps
+    trace = _trace_buffers(max_steps)
+    frames: dict[str, list] = {"time_s": [], "wrist": [], "overview": []}
+    wall0 = time.perf_counter()
+
+    ep.reset(seed)
+    env_mon, phys_mon, adaptor = ep.env_monitor, ep.physics_monitor, ep.adaptor
+    executor = ChunkExecutor(
+        policy,
+        ChunkingConfig(
+            replan_steps=cfg.replan_steps, lookahead_steps=cfg.lookahead_steps, blend_steps=cfg.blend_steps
+        ),
+    )
+    needs_images = bool(getattr(policy, "needs_images", False))
     base_k = env.baseline_gains
     outcome, reason = Outcome.TIMEOUT, f"no success within {max_steps} env steps"
     steps = 0
@@ -174,27 +250,8 @@ def run_episode(
                 if lag > 0:
                     time.sleep(lag)
             action = executor.next_action(observe)
-            if stage == Stage.BASELINE:
-                wrenches = env.step_baseline(action)
-                phys_mon.update_many(wrenches)
-            else:
-                assert adaptor is not None
-                s = env.robot_state()
-                adaptor.on_env_step(s.time_s, coach_input)
-                adaptor.set_action(s, action)
-                for _ in range(task.ticks_per_step):
-                    s = env.robot_state()
-                    phys_mon.update(s.wrench_base_n)
-                    if sense is not None:
-                        dirs = adaptor.proximity_directions(s)
-                        if dirs is not None:
-                            adaptor.set_proximity([sense(u) for u in dirs], dirs, s.time_s)
-                    env.apply(adaptor.tick(s), adaptor.gripper)
-                    env.tick()
-                env.end_step()
+            s = ep.step(action)
             steps = step + 1
-            s = env.robot_state()
-            env_mon.update(s.wrench_base_n)
             tr = trace
             tr["time_s"][step] = s.time_s
             tr["wrench_n"][step] = s.wrench_base_n
@@ -227,18 +284,9 @@ def run_episode(
                     frames["time_s"].append(s.time_s)
                     frames["wrist"].append(imgs["wrist"])
                     frames["overview"].append(imgs["overview"])
-            if decisive.tripped:
-                outcome = Outcome.FORCE_VIOLATION
-                reason = (
-                    f"|F| > {cfg.force_limit_n:.0f} N for {cfg.consecutive_violations} consecutive samples"
-                )
-                break
-            if env.success():
-                outcome, reason = Outcome.SUCCESS, ""
-                break
-            fail = env.failure()
-            if fail:
-                outcome, reason = Outcome.TASK_FAILURE, fail
+            ended = ep.verdict()
+            if ended is not None:
+                outcome, reason = ended
                 break
     except PolicyError as err:
         outcome, reason = Outcome.ERROR, f"policy: {err}"
