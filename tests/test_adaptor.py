@@ -140,3 +140,17 @@ def test_lockstep_delivers_instant_coaches_at_the_same_episode_time():
     t0 = time.perf_counter()
     slow.poll(0.05)
     assert time.perf_counter() - t0 < 0.05 and slow.latest is None
+
+
+def test_soft_threshold_follows_a_lower_force_limit():
+    """alpha softens from 20 N at the default 30 N limit (bit-identical), from 2/3 of a lower one;
+    an explicit threshold at or above the limit is refused with a clear message."""
+
+    assert AdaptorConfig().soft_threshold_n == 20.0
+    assert AdaptorConfig(force_limit_n=60.0).soft_threshold_n == 20.0
+    assert AdaptorConfig(force_limit_n=15.0).soft_threshold_n == 10.0
+    assert AdaptorConfig(force_limit_n=15.0, alpha_soft_threshold_n=5.0).soft_threshold_n == 5.0
+    with pytest.raises(ValueError, match="alpha_soft_threshold_n must lie in"):
+        AdaptorConfig(force_limit_n=15.0, alpha_soft_threshold_n=20.0)
+    with pytest.raises(ValueError, match="force limit must be > 0"):
+        AdaptorConfig(force_limit_n=0.0)

@@ -56,13 +56,16 @@ from compliantvla.motion import ApproachConfig, ApproachLimiter, EquilibriumTarg
 
 log = logging.getLogger(__name__)
 
+DEFAULT_SOFT_THRESHOLD_N = 20.0  # alpha's soft threshold at the default 30 N limit (AdaptorConfig)
+
 
 @dataclass(frozen=True)
 class AdaptorConfig:
     """Every knob of the adaptor, with units."""
 
     force_limit_n: float = 30.0
-    alpha_soft_threshold_n: float = 20.0
+    # where alpha starts to drop; None: soft_threshold_n, min(20 N, 2/3 of the limit) (20 N at 30 N)
+    alpha_soft_threshold_n: float | None = None
     alpha_min: float = imp.ALPHA_MIN
     alpha_mode: str = "axis"  # formats.ALPHA_MODES: per axis or from |F| (impedance.alpha_force)
     alpha_recovery_time_s: float = 0.05
@@ -114,6 +117,22 @@ class AdaptorConfig:
         check_choice("AdaptorConfig.alpha_mode", self.alpha_mode, ALPHA_MODES)
         if self.max_stiffness_scale < 1.0:
             raise ValueError(f"max_stiffness_scale must be >= 1, got {self.max_stiffness_scale}")
+        if not self.force_limit_n > 0.0:
+            raise ValueError(f"the force limit must be > 0 N, got {self.force_limit_n:g}")
+        if not 0.0 <= self.soft_threshold_n < self.force_limit_n:
+            raise ValueError(
+                f"alpha_soft_threshold_n must lie in [0, force_limit_n), got {self.soft_threshold_n:g} N "
+                f"with a {self.force_limit_n:g} N limit"
+            )
+
+    @property
+    def soft_threshold_n(self) -> float:
+        """Force [N] above which alpha drops: ``alpha_soft_threshold_n``, or when that is None
+        ``min(20 N, 2/3 force_limit_n)``: the paper's 20 N below the default 30 N limit, and the
+        same 2:3 ratio for a lower limit (a 15 N limit softens from 10 N)."""
+        if self.alpha_soft_threshold_n is not None:
+            return self.alpha_soft_threshold_n
+        return min(DEFAULT_SOFT_THRESHOLD_N, self.force_limit_n * 2.0 / 3.0)
 
     def for_task(self, task) -> AdaptorConfig:
         """This config with the task's rates and motion model filled in where it leaves them open."""
@@ -328,7 +347,7 @@ class Adaptor:
                 self._force_peak[:] = lp
         a_raw = imp.alpha_force(
             state.wrench_base_n[:3],
-            cfg.alpha_soft_threshold_n,
+            cfg.soft_threshold_n,
             cfg.force_limit_n,
             cfg.alpha_min,
             cfg.alpha_mode,
