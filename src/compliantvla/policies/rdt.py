@@ -290,7 +290,15 @@ def from_env() -> RDTServerPolicy:  # pragma: no cover - needs RDT's code, torch
     (default ``google/t5-v1_1-xxl``), ``RDT_VISION_ENCODER`` (default
     ``google/siglip-so400m-patch14-384``). Serve it with
     ``compliantvla serve --policy compliantvla.policies.rdt:from_env --host 0.0.0.0``.
+    A required variable that is not set is a ``ValueError`` naming it (one line from the CLI).
     """
+    missing = [name for name in ("RDT_ROOT", "RDT_PRETRAINED") if not os.environ.get(name)]
+    if missing:
+        raise ValueError(
+            f"environment variable{'s' if len(missing) > 1 else ''} {' and '.join(missing)} "
+            f"{'are' if len(missing) > 1 else 'is'} not set (RDT_ROOT: a checkout of "
+            "thu-ml/RoboticsDiffusionTransformer; RDT_PRETRAINED: the fine-tuned ManiSkill checkpoint)"
+        )
     import sys
 
     import torch
