@@ -1,4 +1,11 @@
-"""The ``compliantvla`` command line: eval, run, serve, coach, plot, bench."""
+"""The ``compliantvla`` command line: eval, run, serve, coach, plot, bench.
+
+Errors a user can act on (a bad id, value or path, a server that is not up, a missing environment
+variable) end as one line on stderr, ``compliantvla <subcommand>: <what>``, with exit code 2 (bad
+arguments, values, paths) or 1 (runtime failures: a server down, every episode in error, a coach
+that never answered); never a traceback. ``--debug`` (or ``COMPLIANTVLA_DEBUG=1``) re-raises them.
+Anything else is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +18,7 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
@@ -20,8 +28,79 @@ from compliantvla.formats import APPROACH_GATES, STAGES, Stage
 from compliantvla.tasks import TASK_IDS
 
 
+class UserError(Exception):
+    """A mistake the user can fix: ``main`` prints it as one line and exits with ``code``
+    (2: a bad argument, value or path; 1: a runtime failure such as a server that is not up)."""
+
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors on one line (the usage stays behind ``--help``)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: {_one_line(message)} (see {self.prog} --help)\n")
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+# a path the user named is missing, in the way, or not theirs: exit 2 (other OSErrors: 1)
+_PATH_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, PermissionError)
+
+
+def _user_error(err: BaseException) -> tuple[int, str] | None:
+    """(exit code, one-line message) for an error the user can act on; None for a bug."""
+    if isinstance(err, UserError):
+        return err.code, _one_line(err)
+    if isinstance(err, OSError) and err.filename is not None and err.strerror:
+        return (2 if isinstance(err, _PATH_ERRORS) else 1), f"{err.strerror}: {err.filename}"
+    if isinstance(err, FileNotFoundError):
+        return 2, _one_line(err)
+    if isinstance(err, ValueError):  # bad values (parsers, config checks), also a bad file's content
+        return 2, _one_line(err)
+    if isinstance(err, ConnectionError | TimeoutError) or type(err).__name__ == "CoachReplyError":
+        return 1, _one_line(err)
+    if isinstance(err, ImportError) and err.name is not None:  # an optional extra that is missing
+        return 1, _one_line(err)
+    return None
+
+
 def _tasks(text: str) -> tuple[str, ...]:
     return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return value
+
+
+def _out_dir(text: str, flag: str = "--out") -> Path:
+    """The output folder, created; a path that is a file is the user's to fix, not a traceback."""
+    out = Path(text)
+    for parent in (out, *out.parents):
+        if parent.exists() and not parent.is_dir():
+            raise UserError(f"{flag} {text}: {parent} is a file, not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
 
 
 def _protocol(args: argparse.Namespace):
@@ -30,6 +109,8 @@ def _protocol(args: argparse.Namespace):
     from compliantvla.motion import ApproachConfig, MotionConfig
     from compliantvla.policies.chunking import ChunkingConfig
 
+    if not args.force_limit > 0:
+        raise UserError(f"--force-limit must be > 0 N, got {args.force_limit:g}")
     # validates --replan-steps/--lookahead-steps/--blend-steps here, not in every worker
     ChunkingConfig(
         replan_steps=args.replan_steps, lookahead_steps=args.lookahead_steps, blend_steps=args.blend_steps
@@ -58,8 +139,11 @@ def _protocol(args: argparse.Namespace):
 
 
 def _severities(text: str) -> tuple[float, ...]:
-    vals = tuple(float(v) for v in text.split(",") if v.strip())
-    if not vals or any(v < 0 for v in vals):
+    try:
+        vals = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        vals = ()
+    if not vals or any(not v >= 0 for v in vals):
         raise argparse.ArgumentTypeError(f"severity must be one or more numbers >= 0, got {text!r}")
     return vals
 
@@ -142,7 +226,15 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
         help="environment variable holding the policy server's API key (never written anywhere)",
     )
     p.add_argument("--policy-replay", default=None, help="replay: a .json/.npz chunk recording")
-    p.add_argument("--max-steps", type=int, default=None, help="override the task's time limit [env steps]")
+    p.add_argument(
+        "--policy-connect-tries",
+        type=_positive_int,
+        default=5,
+        help="network policies: connection attempts (backoff 0.5 s, doubling) before an episode fails",
+    )
+    p.add_argument(
+        "--max-steps", type=_positive_int, default=None, help="override the task's time limit [env steps]"
+    )
     p.add_argument(
         "--realtime",
         action="store_true",
@@ -229,6 +321,7 @@ def _policy_spec(args: argparse.Namespace):
         port=args.policy_port,
         api_key_env=args.policy_api_key_env,
         replay_path=args.policy_replay,
+        connect_tries=args.policy_connect_tries,
     )
 
 
@@ -246,16 +339,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     from compliantvla.evaluation import plots, report
     from compliantvla.evaluation.metrics import paired_differences, summarize
-    from compliantvla.evaluation.runner import EvalConfig, load_trace, run_eval, validate_tasks
+    from compliantvla.evaluation.runner import EvalConfig, run_eval, validate_tasks
     from compliantvla.formats import check_choice
 
     tasks = _tasks(args.tasks)
-    try:
-        validate_tasks(tasks)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    validate_tasks(tasks)  # a ValueError: one line, exit 2
     stages = _tasks(args.stages)
+    if not stages:
+        raise UserError(f"--stages names no stage; expected some of {', '.join(STAGES)}")
     for stage in stages:
         check_choice("--stages entry", stage, STAGES)
     cfg = EvalConfig(
@@ -273,8 +364,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from compliantvla.evaluation.runner import make_coach
 
         make_coach(cfg.coach, tasks[0], cfg.seeds[0])  # fail now on a missing key or recording
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_dir(args.out)
     severities = args.severity
     total = len(severities) * len(tasks) * len(stages) * args.episodes
     t0 = time.perf_counter()
@@ -313,44 +403,79 @@ def cmd_eval(args: argparse.Namespace) -> int:
             sub = out if len(severities) == 1 else out / f"severity_{sev:g}"
             suffix = "" if len(severities) == 1 else f"_severity_{sev:g}"
             for task in tasks:
-                traces = {}
-                for stage in stages:
-                    p = sub / "traces" / f"{task}_{stage}_{args.seed}.npz"
-                    if p.exists():
-                        traces[stage] = load_trace(p)
-                plots.plot_task_comparison(task, traces, plot_dir / f"{task}_force_stiffness{suffix}.png")
+                traces = _stage_traces(sub / "traces", task, args.seed, stages)
+                if traces:  # none when every stage's episode ended in error before its first step
+                    plots.plot_task_comparison(
+                        task,
+                        traces,
+                        plot_dir / f"{task}_force_stiffness{suffix}.png",
+                        force_limit_n=args.force_limit,
+                    )
         plots.plot_outcomes(summary, plot_dir / "outcomes.png")
         if len(severities) > 1:
             sev_of = {r["policy"]: float(r["severity"]) for r in records if r.get("severity") is not None}
             plots.plot_robustness(summary, sev_of, plot_dir / "robustness.png")
         print(f"plots: {plot_dir}")
     print(f"results: {out / report.RESULTS_JSON} ({len(result['episodes'])} episodes, {wall:.0f} s)")
+    return _explain_failures(args, records)
+
+
+def _explain_failures(args: argparse.Namespace, records: list[dict]) -> int:
+    """Print each distinct reason an episode ended in ``error`` once (task, stage, seed, reason);
+    1 when every episode ended in error or the coach never answered a request, else 0."""
+    seen: set[str] = set()
+    errors = [r for r in records if r["outcome"] == "error"]
+    for rec in errors:
+        if rec["reason"] not in seen:
+            seen.add(rec["reason"])
+            n = sum(1 for r in errors if r["reason"] == rec["reason"])
+            also = f" (and {n - 1} more episode{'s' if n > 2 else ''})" if n > 1 else ""
+            print(
+                f"compliantvla {args.cmd}: error in {rec['task']} {rec['stage']} seed {rec['seed']}{also}: "
+                f"{_one_line(rec['reason'])}",
+                file=sys.stderr,
+            )
+    if records and len(errors) == len(records):
+        print(f"compliantvla {args.cmd}: every episode ended in error", file=sys.stderr)
+        return 1
+    stats = [r["coach_stats"] for r in records if r.get("coach_stats") and r["outcome"] != "error"]
+    requests = sum(st.get("requests", 0) for st in stats)
+    if requests and not sum(st.get("replies", 0) for st in stats):
+        failures: dict[str, int] = {}
+        for st in stats:
+            for kind, n in (st.get("failures") or {}).items():
+                failures[kind] = failures.get(kind, 0) + n
+        why = ", ".join(f"{k} {n}" for k, n in sorted(failures.items())) or "none counted"
+        where = ""
+        if args.coach == "openai":
+            where = f" (--coach-base-url {args.coach_base_url or 'https://api.openai.com/v1'})"
+        print(
+            f"compliantvla {args.cmd}: the coach never answered: {requests} requests, 0 replies "
+            f"(failures: {why}); the offline fallback gave all advice{where}",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     if len(args.severity) != 1:
-        print("error: run takes one --severity value", file=sys.stderr)
-        return 2
+        raise UserError("run takes one --severity value (eval takes a list)")
     from compliantvla.evaluation import plots, report
     from compliantvla.evaluation.protocol import run_episode
     from compliantvla.evaluation.runner import make_coach, make_env, validate_tasks
     from compliantvla.policies.factory import make_policy
 
-    try:
-        validate_tasks((args.task,))
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    validate_tasks((args.task,))
+    protocol = _protocol(args)
+    out = _out_dir(args.out)
     spec = _coach_spec(args)
     coach = make_coach(spec, args.task, args.seed) if args.stage == Stage.ADAPTOR else None
     render = args.frames_every > 0 or (coach is not None and coach.needs_images)
     env = make_env(args.task, render=render or _policy_spec(args).needs_images)
     try:
         policy = make_policy(_policy_spec(args), args.task, args.severity[0], env)
-        record, trace, frames = run_episode(env, policy, args.stage, args.seed, coach, _protocol(args))
+        record, trace, frames = run_episode(env, policy, args.stage, args.seed, coach, protocol)
     finally:
         env.close()
     record["severity"] = args.severity[0]
@@ -367,22 +492,47 @@ def cmd_run(args: argparse.Namespace) -> int:
     (out / "episode.json").write_text(
         json.dumps(report.to_jsonable({"meta": _meta(args), "episode": record}), indent=2)
     )
-    plots.plot_trace(
-        trace, out / "force_stiffness.png", f"{args.task} {args.stage} seed {args.seed}: {record['outcome']}"
-    )
-    peak = max(record["peak_force_n"]) if record["peak_force_n"] else float("nan")
+    if record["steps"]:
+        plots.plot_trace(
+            trace,
+            out / "force_stiffness.png",
+            f"{args.task} {args.stage} seed {args.seed}: {record['outcome']}",
+            force_limit_n=args.force_limit,
+        )
     print(
         f"{args.task} {args.stage} seed {args.seed}: {record['outcome']} {record['reason']} "
-        f"steps {record['steps']} peak |F| {peak:.1f} N -> {out}"
+        f"steps {record['steps']}; {_verdicts(record, args.force_limit)} -> {out}"
     )
-    return 0
+    return _explain_failures(args, [record])
+
+
+def _verdicts(record: dict, limit_n: float) -> str:
+    """Both force verdicts of one episode (3 consecutive samples over the limit): at the env rate
+    and at the physics rate (1 kHz on the MuJoCo tasks); ``--violation-rate`` picks the decisive one."""
+
+    def one(rate: str, peak: list, samples: int, tripped: bool) -> str:
+        top = max(peak) if peak else float("nan")
+        word = "VIOLATION" if tripped else "ok"
+        decisive = "*" if record.get("violation_rate") == rate else ""
+        return f"{rate}{decisive} {word} (peak |F| {top:.1f} N, {samples} samples over)"
+
+    env = one("env", record["peak_force_n"], record["violation_samples"], record["force_violation_env"])
+    phys = one(
+        "physics",
+        record["peak_force_physics_n"],
+        record["violation_samples_physics"],
+        record["force_violation_physics"],
+    )
+    return f"force verdicts at {limit_n:g} N: {env}, {phys}"
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from compliantvla.policies.server import PolicyServer, load_policy_spec
 
-    policy = load_policy_spec(args.policy)
     key = os.environ.get(args.api_key_env) if args.api_key_env else None
+    if args.api_key_env and not key:
+        raise UserError(f"environment variable {args.api_key_env} (--api-key-env) is not set")
+    policy = load_policy_spec(args.policy)
     server = PolicyServer(policy, host=args.host, port=args.port, api_key=key)
     print(f"serving {args.policy} on ws://{args.host}:{args.port} (Ctrl-C to stop)")
     with contextlib.suppress(KeyboardInterrupt):
@@ -390,31 +540,66 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _floats(text: str | None, n: tuple[int, ...]) -> np.ndarray | None:
+def _floats(text: str | None, n: tuple[int, ...], flag: str) -> np.ndarray | None:
     if text is None:
         return None
-    vals = np.array([float(v) for v in text.split(",")])
-    if vals.size not in n:
-        raise ValueError(f"expected {' or '.join(map(str, n))} comma-separated numbers, got {text!r}")
+    try:
+        vals = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        vals = np.array([])
+    if vals.size not in n or not np.all(np.isfinite(vals)):
+        raise UserError(f"{flag} expects {' or '.join(map(str, n))} comma-separated numbers, got {text!r}")
     return vals
+
+
+def _coach_images(args: argparse.Namespace) -> dict[str, np.ndarray]:
+    """The camera images for ``coach``: one frame of a ``run``'s frames.npz, and/or PNG/JPEG files."""
+    images: dict[str, np.ndarray] = {}
+    if args.frames:
+        path = Path(args.frames)
+        if path.is_dir():
+            path = path / "frames.npz"
+        if not path.is_file():
+            raise UserError(
+                f"--frames {args.frames}: no such file (a `compliantvla run` folder's frames.npz)"
+            )
+        with np.load(path) as data:
+            if not {"wrist", "overview"} <= set(data.files):
+                raise UserError(f"--frames {path}: not a frames.npz (needs 'wrist' and 'overview')")
+            n = len(data["wrist"])
+            if not -n <= args.frame_index < n:
+                raise UserError(f"--frame-index {args.frame_index}: {path} holds {n} frames")
+            images = {key: np.asarray(data[key][args.frame_index]) for key in ("wrist", "overview")}
+    for key in ("wrist", "overview"):
+        path = getattr(args, key)
+        if path:
+            from PIL import Image, UnidentifiedImageError
+
+            try:
+                images[key] = np.asarray(Image.open(path).convert("RGB"))
+            except UnidentifiedImageError:
+                raise UserError(f"--{key} {path}: not an image file") from None
+    return images
 
 
 def cmd_coach(args: argparse.Namespace) -> int:
     from compliantvla.coach.base import CoachInput
     from compliantvla.formats import ImpedanceRange
 
-    force = _floats(args.force, (3, 6))
+    force = _floats(args.force, (3, 6), "--force")
+    assert force is not None  # --force is required
     wrench = np.zeros(6)
     wrench[: force.size] = force
-    vel = _floats(args.velocity, (3,))
-    motion = _floats(args.motion, (3,))
-    images = {}
-    for key in ("wrist", "overview"):
-        path = getattr(args, key)
-        if path:
-            from PIL import Image
-
-            images[key] = np.asarray(Image.open(path).convert("RGB"))
+    vel = _floats(args.velocity, (3,), "--velocity")
+    motion = _floats(args.motion, (3,), "--motion")
+    if not 0 < args.k_min <= args.k_max:
+        raise UserError(f"need 0 < --k-min <= --k-max, got {args.k_min:g} and {args.k_max:g}")
+    images = _coach_images(args)
+    if args.backend == "openai" and set(images) != {"wrist", "overview"}:
+        raise UserError(
+            "the openai coach needs both camera images: --frames DIR/frames.npz (what `compliantvla run` "
+            "saves) or --wrist PNG --overview PNG"
+        )
     inp = CoachInput(
         time_s=0.0,
         instruction=args.instruction,
@@ -434,12 +619,19 @@ def cmd_coach(args: argparse.Namespace) -> int:
             model=args.model,
             api_key_env=args.api_key_env,
             mode=args.mode,
+            timeout_s=args.timeout,
         )
     )
     if hasattr(coach, "reset"):
         coach.reset()
     t0 = time.perf_counter()
-    advice = coach.advise(inp)
+    try:
+        advice = coach.advise(inp)
+    except Exception as err:
+        if type(err).__name__ != "CoachReplyError":
+            raise
+        url = args.base_url or "https://api.openai.com/v1"
+        raise UserError(f"{err} (--base-url {url})", code=1) from err
     latency = time.perf_counter() - t0
     out = {
         "phase": advice.phase.value,
@@ -460,23 +652,49 @@ def cmd_coach(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stage_traces(folder: Path, task: str, seed: int, stages) -> dict:
+    """The traces of one task and seed that hold at least one step, by stage."""
+    from compliantvla.evaluation.runner import load_trace
+
+    traces = {}
+    for stage in stages:
+        path = folder / f"{task}_{stage}_{seed}.npz"
+        if path.exists():
+            trace = load_trace(path)
+            if len(trace["time_s"]):
+                traces[stage] = trace
+    return traces
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from compliantvla.evaluation import plots, report
     from compliantvla.evaluation.runner import load_trace
 
     src = Path(args.results)
+    if not src.is_dir():
+        what = "is a file, not a folder" if src.exists() else "no such folder"
+        raise UserError(f"{args.results}: {what} (an `eval --out` or `run --out` folder)")
+    if not (src / "trace.npz").exists() and not (src / report.RESULTS_JSON).exists():
+        raise UserError(f"{args.results}: holds neither {report.RESULTS_JSON} (eval) nor trace.npz (run)")
     if (src / "trace.npz").exists():
-        plots.plot_trace(load_trace(src / "trace.npz"), src / "force_stiffness.png", src.name)
+        trace = load_trace(src / "trace.npz")
+        if not len(trace["time_s"]):
+            raise UserError(f"{args.results}: the episode ended before its first step (see episode.json)")
+        plots.plot_trace(trace, src / "force_stiffness.png", src.name)
         print(src / "force_stiffness.png")
         return 0
     res = report.load_results(src)
     plots.plot_outcomes(res["summary"], src / "plots" / "outcomes.png")
     for task in dict.fromkeys(r["task"] for r in res["episodes"]):
         seed = min(r["seed"] for r in res["episodes"] if r["task"] == task)
-        traces = {
-            s: load_trace(p) for s in STAGES if (p := src / "traces" / f"{task}_{s}_{seed}.npz").exists()
-        }
-        plots.plot_task_comparison(task, traces, src / "plots" / f"{task}_force_stiffness.png")
+        traces = _stage_traces(src / "traces", task, seed, STAGES)
+        if traces:
+            plots.plot_task_comparison(
+                task,
+                traces,
+                src / "plots" / f"{task}_force_stiffness.png",
+                force_limit_n=res["meta"].get("force_limit_n", 30.0),
+            )
     print(src / "plots")
     return 0
 
@@ -490,48 +708,77 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="compliantvla", description=__doc__)
+    ap = _Parser(
+        prog="compliantvla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--version", action="version", version=__version__)
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--debug",
+        action="store_true",
+        help="show the traceback of an error (also COMPLIANTVLA_DEBUG=1)",
+    )
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("eval", help="two-stage evaluation: baseline controller vs. adaptor, paired seeds")
+    p = sub.add_parser(
+        "eval", help="two-stage evaluation: baseline controller vs. adaptor, paired seeds", parents=[common]
+    )
     p.add_argument("--tasks", default="R1,R2", help=f"comma-separated task ids ({', '.join(TASK_IDS)})")
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--episodes", type=_positive_int, default=10, help="seeds per task and stage (>= 1)")
     p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seed .. seed+N-1")
     p.add_argument("--stages", default="baseline,adaptor")
     p.add_argument("--out", default="runs/eval")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    p.add_argument(
+        "--workers", type=_positive_int, default=min(2, os.cpu_count() or 1), help="worker processes"
+    )
     p.add_argument("--no-plots", action="store_true")
     _add_protocol_args(p)
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("run", help="one episode with its time series, plot and camera frames")
+    p = sub.add_parser(
+        "run", help="one episode with its time series, plot and camera frames", parents=[common]
+    )
     p.add_argument("--task", required=True, help=f"task id ({', '.join(TASK_IDS)})")
     p.add_argument("--stage", default=Stage.ADAPTOR.value, choices=list(STAGES))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/episode")
     p.add_argument(
-        "--frames-every", type=int, default=10, help="save camera frames every k env steps (0: none)"
+        "--frames-every",
+        type=_nonnegative_int,
+        default=10,
+        help="save camera frames every k env steps (0: none)",
     )
     _add_protocol_args(p)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("serve", help="serve a policy over the openpi websocket protocol")
+    p = sub.add_parser("serve", help="serve a policy over the openpi websocket protocol", parents=[common])
     p.add_argument("--policy", required=True, help="replay:PATH or MODULE:FACTORY")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--api-key-env", default=None, help="environment variable holding the API key to require")
     p.set_defaults(func=cmd_serve)
 
-    p = sub.add_parser("coach", help="ask a coach once about one observation")
+    p = sub.add_parser("coach", help="ask a coach once about one observation", parents=[common])
     p.add_argument("--backend", default="offline", choices=["offline", "rules", "scenario", "openai"])
     p.add_argument("--base-url", default=None, help="openai: server URL (default api.openai.com)")
     p.add_argument("--model", default="gpt-4o-mini")
     p.add_argument("--api-key-env", default="OPENAI_API_KEY", help="openai: variable holding the key")
     p.add_argument("--mode", default="two_step", choices=["two_step", "combined"], help="openai: prompts")
     p.add_argument("--instruction", required=True)
-    p.add_argument("--wrist", default=None)
-    p.add_argument("--overview", default=None)
+    p.add_argument(
+        "--frames",
+        default=None,
+        metavar="FRAMES.npz",
+        help="camera images from a `run` (its folder or frames.npz; the openai backend needs images)",
+    )
+    p.add_argument(
+        "--frame-index", type=int, default=-1, help="which saved frame --frames takes (default: the last)"
+    )
+    p.add_argument("--wrist", default=None, help="wrist camera image file (PNG/JPEG; overrides --frames)")
+    p.add_argument("--overview", default=None, help="overview camera image file (overrides --frames)")
+    p.add_argument(
+        "--timeout", type=float, default=None, help="openai: seconds for the whole request (default 10)"
+    )
     p.add_argument("--force", required=True, help="FX,FY,FZ[,TX,TY,TZ] in N (and Nm)")
     p.add_argument("--velocity", default=None, help="VX,VY,VZ in m/s")
     p.add_argument("--motion", default=None, help="commanded motion over one env step DX,DY,DZ in m")
@@ -541,12 +788,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_coach)
 
-    p = sub.add_parser("plot", help="redraw plots from a results folder or an episode folder")
+    p = sub.add_parser(
+        "plot", help="redraw plots from a results folder or an episode folder", parents=[common]
+    )
     p.add_argument("results")
     p.set_defaults(func=cmd_plot)
 
-    p = sub.add_parser("bench", help="VIC tick vs. mj_step timing on the R2 scene")
-    p.add_argument("--ticks", type=int, default=5000)
+    p = sub.add_parser("bench", help="VIC tick vs. mj_step timing on the R2 scene", parents=[common])
+    p.add_argument("--ticks", type=_positive_int, default=5000)
     p.set_defaults(func=cmd_bench)
     return ap
 
@@ -555,9 +804,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        print(f"compliantvla {args.cmd}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:
+        found = _user_error(err)
+        if found is None or args.debug or os.environ.get("COMPLIANTVLA_DEBUG", "") not in ("", "0"):
+            raise
+        code, message = found
+        print(f"compliantvla {args.cmd}: {message}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":
