@@ -289,6 +289,7 @@ def test_eval_takes_the_papers_range_and_records_it(tmp_path):
     doc = json.loads((out / "results.json").read_text())
     assert doc["meta"]["impedance_range_n_per_m"] == [800.0, 1000.0]
     assert doc["meta"]["adaptor_config"]["motion"]["enabled"] is True
+    assert doc["meta"]["alpha_soft_threshold_n"] == 20.0  # the effective value at the 30 N limit
     log = doc["episodes"][0]["advice_log"]
     assert log and all(800.0 <= k <= 1000.0 for e in log for k in e["stiffness_n_per_m"])
     bad = subprocess.run(

@@ -303,6 +303,8 @@ def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
         # every adaptor knob with its unit in its name (per-task values such as the contact stiffness
         # and reference mass are None here: the task's TaskSpec fills them in)
         "adaptor_config": _protocol(args).adaptor,
+        # the threshold alpha starts at (adaptor_config's None: min(20 N, 2/3 of the force limit))
+        "alpha_soft_threshold_n": _protocol(args).adaptor.soft_threshold_n,
         "impedance_range_n_per_m": getattr(args, "impedance_range", None),  # None: each task's
         "python": platform.python_version(),
         "created_unix_s": time.time(),
