@@ -142,6 +142,27 @@ CASES = [
         {},
     ),
     (
+        "policy replay: spelling, missing",
+        ["eval", "--tasks", "R1", *FAST, "--policy", "replay:{tmp}/m.json", "--out", "{tmp}/o"],
+        2,
+        "does not exist",
+        {},
+    ),
+    (
+        "policy module not on the path",
+        ["run", "--task", "R1", "--policy", "no_such_module_xyz:make", "--out", "{tmp}/o"],
+        2,
+        "no module named 'no_such_module_xyz'",
+        {},
+    ),
+    (
+        "policy unknown kind",
+        ["eval", "--tasks", "R1", *FAST, "--policy", "pi0", "--out", "{tmp}/o"],
+        2,
+        "MODULE:FACTORY",
+        {},
+    ),
+    (
         "policy api key variable unset",
         ["eval", *FAST, "--policy", "openpi", "--policy-api-key-env", "CVLA_NO_KEY_X", "--out", "{tmp}/o"],
         2,

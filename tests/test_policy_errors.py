@@ -218,3 +218,52 @@ def load_replay_policy(path: Any) -> Any:
     from compliantvla.policies.server import load_policy_spec
 
     return load_policy_spec(f"replay:{path}")
+
+
+def test_eval_and_run_take_your_policy_by_name(tmp_path) -> None:
+    """``--policy MODULE:FACTORY`` and ``--policy replay:PATH``: the spelling ``serve`` takes, in
+    eval and run; the results record the policy's own name and the factory."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    (tmp_path / "own_policy.py").write_text(
+        "import numpy as np\n"
+        "from compliantvla.formats import ActionChunk\n\n"
+        "class Down:\n"
+        "    name = 'own-down'\n"
+        "    def reset(self, seed):\n"
+        "        pass\n"
+        "    def infer(self, obs):\n"
+        "        return ActionChunk(np.tile([0, 0, -0.2, 0, 0, 0, 1.0], (10, 1)))\n\n"
+        "def make():\n"
+        "    return Down()\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    base = [sys.executable, "-m", "compliantvla.cli"]
+    out = tmp_path / "run"
+    subprocess.run(
+        [*base, "eval", "--tasks", "R2", "--episodes", "1", "--max-steps", "10", "--no-plots"]
+        + ["--policy", "own_policy:make", "--out", str(out)],
+        check=True,
+        capture_output=True,
+        env=env,
+        timeout=300,
+    )
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["meta"]["policy_config"] == {"kind": "module", "factory": "own_policy:make"}
+    assert {e["policy"] for e in doc["episodes"]} == {"own-down"}
+    assert {e["stage"] for e in doc["episodes"]} == {"baseline", "adaptor"}
+    rec = tmp_path / "rec.json"
+    rec.write_text(json.dumps({"chunks": [[[0, 0, -0.1, 0, 0, 0, 1.0]] * 10] * 3}))
+    done = subprocess.run(
+        [*base, "run", "--task", "R2", "--max-steps", "10", "--policy", f"replay:{rec}"]
+        + ["--out", str(tmp_path / "one")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "force verdicts" in done.stdout

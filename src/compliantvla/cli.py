@@ -212,9 +212,10 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--policy",
         default="scripted",
-        choices=["scripted", "openpi", "openvla-oft", "rdt", "replay"],
-        help="scripted stand-in, an openpi server (Pi0/Pi0.5), an OpenVLA-OFT deploy.py server, "
-        "RDT-1B behind `compliantvla serve`, or a recorded replay",
+        metavar="POLICY",
+        help="scripted (the stand-in), openpi (Pi0/Pi0.5 server), openvla-oft (deploy.py server), rdt "
+        "(RDT-1B behind `compliantvla serve`), replay:PATH (recorded chunks) or MODULE:FACTORY (your "
+        "own policy: FACTORY() per episode, as `serve --policy` takes it)",
     )
     p.add_argument("--policy-host", default="127.0.0.1", help="policy server host")
     p.add_argument(
@@ -317,8 +318,8 @@ def _policy_spec(args: argparse.Namespace):
     """The ``--policy*`` flags as a PolicySpec (plain values; the policy is built per episode)."""
     from compliantvla.policies.factory import PolicySpec
 
-    return PolicySpec(
-        kind=args.policy,
+    return PolicySpec.parse(
+        args.policy,
         host=args.policy_host,
         port=args.policy_port,
         api_key_env=args.policy_api_key_env,
@@ -328,11 +329,13 @@ def _policy_spec(args: argparse.Namespace):
 
 
 def _policy_description(args: argparse.Namespace) -> str:
-    if args.policy == "scripted":
-        return "scripted stand-in (privileged sim state, VLA action format)"
-    if args.policy == "replay":
-        return f"replay of recorded chunks ({args.policy_replay})"
     spec = _policy_spec(args)
+    if spec.kind == "scripted":
+        return "scripted stand-in (privileged sim state, VLA action format)"
+    if spec.kind == "replay":
+        return f"replay of recorded chunks ({spec.replay_path})"
+    if spec.kind == "module":
+        return f"your policy {spec.factory} (in process)"
     return f"{args.policy} policy server at {spec.host}:{spec.resolved_port} (metadata per episode)"
 
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import hmac
 import http
-import importlib
 import logging
 import threading
 import time
@@ -34,6 +33,7 @@ from typing import Any
 
 from compliantvla.formats import ActionChunk
 from compliantvla.policies import msgpack_numpy
+from compliantvla.policies.factory import load_named_policy
 from compliantvla.policies.openpi import DEFAULT_MAX_FRAME_BYTES
 from compliantvla.policies.replay import ReplayPolicy
 
@@ -44,35 +44,8 @@ _ERROR_CLOSE_REASON = "Internal server error. Traceback included in previous fra
 
 
 def load_policy_spec(spec: str) -> Any:
-    """Build the policy a spec names.
-
-    - ``"replay:PATH"``: a :class:`ReplayPolicy` over the ``.json``/``.npz`` file at PATH.
-    - ``"MODULE:FACTORY"``: ``importlib.import_module(MODULE)``, then ``FACTORY()`` (FACTORY may be
-      dotted, e.g. ``"mypkg.policies:Registry.make_default"``); it must return an object with
-      ``infer``.
-    """
-    kind, sep, rest = spec.partition(":")
-    if not sep or not kind or not rest:
-        raise ValueError(f"policy spec must be 'replay:PATH' or 'MODULE:FACTORY', got {spec!r}")
-    if kind == "replay":
-        return ReplayPolicy.from_file(rest)
-    try:
-        target: Any = importlib.import_module(kind)
-    except ImportError as exc:
-        raise ValueError(f"policy spec {spec!r}: cannot import module {kind!r}: {exc}") from exc
-    for part in rest.split("."):
-        try:
-            target = getattr(target, part)
-        except AttributeError as exc:
-            raise ValueError(f"policy spec {spec!r}: {kind!r} has no attribute {rest!r}") from exc
-    if not callable(target):
-        raise ValueError(f"policy spec {spec!r}: {rest!r} is not callable")
-    policy = target()
-    if not callable(getattr(policy, "infer", None)):
-        raise ValueError(
-            f"policy spec {spec!r}: factory returned {type(policy).__name__}, which has no infer()"
-        )
-    return policy
+    """Build the policy a ``replay:PATH`` or ``MODULE:FACTORY`` spec names (``factory.load_named_policy``)."""
+    return load_named_policy(spec)
 
 
 def _reply_dict(result: Any) -> dict[str, Any]:
