@@ -244,8 +244,21 @@ def test_eval_and_run_take_your_policy_by_name(tmp_path) -> None:
     base = [sys.executable, "-m", "compliantvla.cli"]
     out = tmp_path / "run"
     subprocess.run(
-        [*base, "eval", "--tasks", "R2", "--episodes", "1", "--max-steps", "10", "--no-plots"]
-        + ["--policy", "own_policy:make", "--out", str(out)],
+        [
+            *base,
+            "eval",
+            "--tasks",
+            "R2",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "10",
+            "--no-plots",
+            "--policy",
+            "own_policy:make",
+            "--out",
+            str(out),
+        ],
         check=True,
         capture_output=True,
         env=env,
@@ -258,8 +271,18 @@ def test_eval_and_run_take_your_policy_by_name(tmp_path) -> None:
     rec = tmp_path / "rec.json"
     rec.write_text(json.dumps({"chunks": [[[0, 0, -0.1, 0, 0, 0, 1.0]] * 10] * 3}))
     done = subprocess.run(
-        [*base, "run", "--task", "R2", "--max-steps", "10", "--policy", f"replay:{rec}"]
-        + ["--out", str(tmp_path / "one")],
+        [
+            *base,
+            "run",
+            "--task",
+            "R2",
+            "--max-steps",
+            "10",
+            "--policy",
+            f"replay:{rec}",
+            "--out",
+            str(tmp_path / "one"),
+        ],
         capture_output=True,
         text=True,
         env=env,

@@ -35,7 +35,6 @@ from compliantvla.formats import ActionChunk
 from compliantvla.policies import msgpack_numpy
 from compliantvla.policies.factory import load_named_policy
 from compliantvla.policies.openpi import DEFAULT_MAX_FRAME_BYTES
-from compliantvla.policies.replay import ReplayPolicy
 
 logger = logging.getLogger(__name__)
 
