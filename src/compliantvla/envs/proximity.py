@@ -7,9 +7,9 @@ time-of-flight sensor gives it, with the gripper and a grasped object masked out
 
 This is that sensor modelled in MuJoCo: three parallel rays along a direction, from the TCP and
 from beside it at each finger (what touches first is often a fingertip, not the point between
-them), cast with ``mj_ray``; geoms of the robot and of a body held between both fingers are
-transparent (the ray continues behind them), as are geoms that cannot collide (visual meshes,
-markers). The reading is
+them), cast with ``mj_ray``; geoms of the robot and of a body a finger touches (held or
+pushed) are transparent (the ray continues behind them), as are geoms that cannot collide
+(visual meshes, markers). The reading is
 the shortest distance from where a ray last left the hand (the tool's surface along that ray:
 fingers, a held eraser) to the first other collidable geom: 0 when touching, ``inf`` beyond the
 range.
@@ -43,8 +43,8 @@ class MujocoProximity:
     """Distance [m] from the hand's surface to the first other collidable geom along a direction.
 
     ``robot_body_ids``: the arm and hand (transparent); ``left_finger_body_ids`` /
-    ``right_finger_body_ids``: a body touching both is held and transparent too. ``origin_site_id``:
-    the TCP site the ray starts from. Directions are in the world frame.
+    ``right_finger_body_ids``: a body touching a finger is held (or pushed) and transparent too.
+    ``origin_site_id``: the TCP site the ray starts from. Directions are in the world frame.
     """
 
     def __init__(
@@ -62,10 +62,8 @@ class MujocoProximity:
         self.max_range_m = max_range_m
         self._robot = np.zeros(model.nbody, dtype=bool)
         self._robot[list(robot_body_ids)] = True
-        self._left = np.zeros(model.nbody, dtype=bool)
-        self._left[list(left_finger_body_ids)] = True
-        self._right = np.zeros(model.nbody, dtype=bool)
-        self._right[list(right_finger_body_ids)] = True
+        self._finger = np.zeros(model.nbody, dtype=bool)
+        self._finger[list(left_finger_body_ids | right_finger_body_ids)] = True
         self._collidable = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
         self._geomid = np.array([-1], dtype=np.int32)
         self._pnt = np.zeros(3)
@@ -75,20 +73,17 @@ class MujocoProximity:
         self._right_id = min(right_finger_body_ids)
 
     def held_body_ids(self) -> set[int]:
-        """Bodies in contact with both fingers (a grasped object moves with the hand)."""
+        """Bodies in contact with a finger: grasped (they move with the hand; a mug held by its
+        handle touches one finger pad at a time) or pushed (the hand touches them already)."""
         m, d = self.model, self.data
-        left: set[int] = set()
-        right: set[int] = set()
+        held: set[int] = set()
         for i in range(d.ncon):
             c = d.contact[i]
             b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
             for finger, other in ((b1, b2), (b2, b1)):
-                if not self._robot[other]:
-                    if self._left[finger]:
-                        left.add(other)
-                    elif self._right[finger]:
-                        right.add(other)
-        return left & right
+                if not self._robot[other] and self._finger[finger]:
+                    held.add(other)
+        return held
 
     def gap_m(self, direction: np.ndarray) -> float:
         """The gap along ``direction`` (world frame, any length > 0); ``inf`` beyond the range."""
