@@ -49,8 +49,8 @@ from compliantvla.formats import (
     ImpedanceRange,
     RobotState,
     check_choice,
+    deltas_to_target,
     row_deltas,
-    row_to_target,
 )
 from compliantvla.motion import ApproachConfig, ApproachLimiter, EquilibriumTarget, MotionConfig
 
@@ -198,6 +198,7 @@ class Adaptor:
         self.touching = False
         self._brake_wrench = np.zeros(6)
         self._guarded_target = np.zeros(3)
+        self._soft_threshold_n = cfg.soft_threshold_n  # resolved once, not per tick
         self._target_twist = np.zeros(6)
         self.m_eff = np.ones(6)
         self.in_contact = False
@@ -261,9 +262,8 @@ class Adaptor:
 
     def set_action(self, state: RobotState, action: np.ndarray) -> None:
         """One action row -> Cartesian target relative to the current TCP pose (robosuite OSC convention)."""
-        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        self.commanded_motion_m, delta_rotvec_rad = row_deltas(a)
-        self.gripper = float(a[6])
+        self.commanded_motion_m, delta_rotvec_rad = row_deltas(action)
+        self.gripper = float(np.clip(action[6], -1.0, 1.0))
         # the coach off the safety path: its silence counts as "may be about to touch"
         guarded = self.using_fallback or self.advice is None or self.phase is Phase.APPROACHING
         self.approach.set_row(self.commanded_motion_m, self.config.control_period_s, guarded)
@@ -272,8 +272,8 @@ class Adaptor:
                 state.tcp_pos_base_m, state.tcp_rot_base, self.commanded_motion_m, delta_rotvec_rad
             )
             return
-        self.target_pos_base_m, self.target_rot_base = row_to_target(
-            state.tcp_pos_base_m, state.tcp_rot_base, a
+        self.target_pos_base_m, self.target_rot_base = deltas_to_target(
+            state.tcp_pos_base_m, state.tcp_rot_base, self.commanded_motion_m, delta_rotvec_rad
         )
 
     def _with_force_peak(self, make_input: Callable[[], CoachInput]) -> Callable[[], CoachInput]:
@@ -347,7 +347,7 @@ class Adaptor:
                 self._force_peak[:] = lp
         a_raw = imp.alpha_force(
             state.wrench_base_n[:3],
-            cfg.soft_threshold_n,
+            self._soft_threshold_n,
             cfg.force_limit_n,
             cfg.alpha_min,
             cfg.alpha_mode,
@@ -407,30 +407,28 @@ class Adaptor:
                 self._target_twist[3:] = tgt.ang_vel_rad_per_s
                 twist = self._target_twist
         extra = None
+        target = self.target_pos_base_m
         if cfg.approach.enabled:
-            v = state.jac_base[:3] @ state.dq_rad_per_s
-            brake = self.approach.tick(
-                v,
+            lim = self.approach
+            # Lambda_p (a 3x3 inverse) only on ticks where the limiter may brake
+            lam = (
+                self.controller.translational_inertia(state)
+                if lim.could_brake(self.touching, self.in_contact, state.time_s)
+                else None
+            )
+            brake = lim.tick(
+                state.jac_base[:3] @ state.dq_rad_per_s,
                 self._force_lp,
                 self.touching,
                 self.in_contact,
-                self.controller.translational_inertia(state),
+                lam,
                 cfg.contact_stiffness_n_per_m or 0.0,
                 state.time_s,
             )
             if brake.any():
                 self._brake_wrench[:3] = brake
                 extra = self._brake_wrench
-        target = self.target_pos_base_m
-        u = self.approach.guard_dir
-        if u is not None:
-            # near a surface the spring may push toward it with at most the touch force: the brake
-            # then only has the arm's momentum to take, not the lead a blocked VLA keeps adding
-            e_u = float((target - state.tcp_pos_base_m) @ u)
-            k_u = float(u @ (k_prop * u))
-            cap = cfg.approach.touch_force_n / max(k_u, 1e-6)
-            if e_u > cap:
-                target = np.subtract(target, (e_u - cap) * u, out=self._guarded_target)
+            target = lim.cap_target(target, state.tcp_pos_base_m, k_prop, self._guarded_target)
         tau = self.controller.compute(state, target, self.target_rot_base, g, twist, extra)
         if cfg.energy_tank:
             v = self.controller.last_twist[:3]

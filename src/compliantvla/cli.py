@@ -17,6 +17,7 @@ import os
 import platform
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import NoReturn
 
@@ -73,24 +74,23 @@ def _tasks(text: str) -> tuple[str, ...]:
     return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
-    return value
+def _int_at_least(lo: int):
+    """An argparse type: a whole number >= ``lo``, else a one-line error saying so."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = lo - 1
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {lo}, got {text!r}")
+        return value
+
+    return parse
 
 
-def _nonnegative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
-    return value
+_positive_int = _int_at_least(1)
+_nonnegative_int = _int_at_least(0)
 
 
 def _out_dir(text: str, flag: str = "--out") -> Path:
@@ -289,6 +289,7 @@ def _coach_spec(args: argparse.Namespace):
 
 
 def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
+    adaptor = _protocol(args).adaptor
     meta = {
         "compliantvla_version": __version__,
         "command": " ".join(sys.argv),
@@ -303,9 +304,9 @@ def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
         "replan_steps": args.replan_steps,
         # every adaptor knob with its unit in its name (per-task values such as the contact stiffness
         # and reference mass are None here: the task's TaskSpec fills them in)
-        "adaptor_config": _protocol(args).adaptor,
+        "adaptor_config": adaptor,
         # the threshold alpha starts at (adaptor_config's None: min(20 N, 2/3 of the force limit))
-        "alpha_soft_threshold_n": _protocol(args).adaptor.soft_threshold_n,
+        "alpha_soft_threshold_n": adaptor.soft_threshold_n,
         "impedance_range_n_per_m": getattr(args, "impedance_range", None),  # None: each task's
         "python": platform.python_version(),
         "created_unix_s": time.time(),
@@ -428,12 +429,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def _explain_failures(args: argparse.Namespace, records: list[dict]) -> int:
     """Print each distinct reason an episode ended in ``error`` once (task, stage, seed, reason);
     1 when every episode ended in error or the coach never answered a request, else 0."""
-    seen: set[str] = set()
     errors = [r for r in records if r["outcome"] == "error"]
+    counts = Counter(r["reason"] for r in errors)
+    seen: set[str] = set()
     for rec in errors:
         if rec["reason"] not in seen:
             seen.add(rec["reason"])
-            n = sum(1 for r in errors if r["reason"] == rec["reason"])
+            n = counts[rec["reason"]]
             also = f" (and {n - 1} more episode{'s' if n > 2 else ''})" if n > 1 else ""
             print(
                 f"compliantvla {args.cmd}: error in {rec['task']} {rec['stage']} seed {rec['seed']}{also}: "

@@ -90,12 +90,20 @@ def row_to_target(pos_m: np.ndarray, rot: np.ndarray, row: np.ndarray) -> tuple[
 
     ``pos_m`` (3,) [m] and ``rot`` (3, 3) ``base_R_tcp`` are the measured pose; returns
     ``(pos_m + dp, exp(drv) @ rot)`` with ``(dp, drv) = row_deltas(row)`` (the rotation in the base
-    frame, the OSC convention). Both users, the adaptor's default target and the MuJoCo scenes'
-    baseline controller, clip the row to [-1, 1] (so there is no option to skip it); the row is
-    read as float64 (every row the evaluation executes already is one).
+    frame, the OSC convention). Both users, the adaptor's default target (through
+    ``deltas_to_target``, as it keeps the deltas) and the MuJoCo scenes' baseline controller, clip
+    the row to [-1, 1] (so there is no option to skip it); the row is read as float64 (every row
+    the evaluation executes already is one).
     """
     dp, drv = row_deltas(row)
-    return pos_m + dp, rotvec_to_mat(drv) @ rot
+    return deltas_to_target(pos_m, rot, dp, drv)
+
+
+def deltas_to_target(
+    pos_m: np.ndarray, rot: np.ndarray, delta_pos_m: np.ndarray, delta_rotvec_rad: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``row_to_target`` for deltas already scaled by ``row_deltas`` (a caller that needs them too)."""
+    return pos_m + delta_pos_m, rotvec_to_mat(delta_rotvec_rad) @ rot
 
 
 # --- robot state and observation ----------------------------------------------------------------

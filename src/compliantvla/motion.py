@@ -248,6 +248,7 @@ class ApproachLimiter:
         self._gap_time_s = -math.inf
         self._next_sense_s = 0.0
         self._surface_since_s = math.inf  # since when the gap has been a contact's
+        self._any_gap = False  # a reading in range (else the proximity gate has nothing to brake)
         # where a surface is near (proximity gate): the unit direction toward it, else None; the
         # adaptor then bounds the spring's push along it to the touch force
         self.guard_dir: np.ndarray | None = None
@@ -264,6 +265,8 @@ class ApproachLimiter:
         self._gap_time_s = -math.inf
         self._next_sense_s = 0.0
         self._surface_since_s = math.inf
+        self._any_gap = False
+        self.guard_dir = None
 
     def proximity_directions(self, velocity_m_per_s: np.ndarray, time_s: float) -> np.ndarray | None:
         """The unit directions (k, 3) to read the gap along now, or None if no reading is due.
@@ -278,10 +281,11 @@ class ApproachLimiter:
         self._next_sense_s = time_s + cfg.proximity_period_s
         speed = math.sqrt(float(velocity_m_per_s @ velocity_m_per_s))
         self._n_gaps = 0
+        self._any_gap = False
         if speed < cfg.min_sense_speed_m_per_s:
             return None
         dirs = self._sense_dirs
-        dirs[0] = velocity_m_per_s / speed
+        np.divide(velocity_m_per_s, speed, out=dirs[0])
         k = 1
         for i in range(3):
             if abs(velocity_m_per_s[i]) > cfg.min_sense_speed_m_per_s and abs(dirs[0, i]) < 0.999:
@@ -301,6 +305,7 @@ class ApproachLimiter:
         self._n_gaps = k
         self._gap_time_s = time_s
         self.gap_m = float(self._gaps[:k].min()) if k else math.inf
+        self._any_gap = math.isfinite(self.gap_m)
         if self.gap_m > self.config.surface_gap_m:
             self._surface_since_s = math.inf
         elif not math.isfinite(self._surface_since_s):
@@ -311,11 +316,28 @@ class ApproachLimiter:
         commanded speed adds to it here."""
         cfg = self.config
         n = float(np.linalg.norm(commanded_motion_m))
-        self.guarded = cfg.enabled and n > 1e-6 and (guarded or n / step_period_s < cfg.slow_command_m_per_s)
+        self.guarded = (
+            cfg.enabled
+            and cfg.gate == "command"  # the proximity gate reads the sensor, not the command
+            and n > 1e-6
+            and (guarded or n / step_period_s < cfg.slow_command_m_per_s)
+        )
         share = commanded_motion_m / n if self.guarded else np.zeros(3)
         self._approach_dirs = [
             np.sign(share[i]) * _AXES[i] for i in range(3) if abs(share[i]) > cfg.axis_share
         ]
+
+    def could_brake(self, touching: bool, in_contact: bool, time_s: float) -> bool:
+        """Whether ``tick`` may brake now; when not, it needs no inertia (the caller may skip
+        computing Lambda_p)."""
+        cfg = self.config
+        if not cfg.enabled or touching:
+            return False
+        if cfg.gate == "proximity":  # the sensor sees a surface just left too
+            return self._any_gap and time_s - self._surface_since_s < cfg.surface_settle_s
+        if in_contact:
+            return bool(self._contact_dir.any())
+        return self.guarded and bool(self._approach_dirs)
 
     def tick(
         self,
@@ -323,71 +345,86 @@ class ApproachLimiter:
         force_lp_n: np.ndarray,
         touching: bool,
         in_contact: bool,
-        lambda_pos: np.ndarray,
+        lambda_pos: np.ndarray | None,
         contact_stiffness_n_per_m: float,
         time_s: float = 0.0,
     ) -> np.ndarray:
         """The braking force for this tick. ``touching``: the force is above the onset now;
-        ``in_contact``: a contact within the hold time (the hand may be off the surface again)."""
+        ``in_contact``: a contact within the hold time (the hand may be off the surface again);
+        ``lambda_pos``: (J_p M^-1 J_p^T)^-1, read only where ``could_brake``."""
         cfg = self.config
         self.brake_n[:] = 0.0
         self.speed_bound_m_per_s = math.inf
         self.guard_dir = None
-        if not cfg.enabled:
-            return self.brake_n
-        if touching:
+        if cfg.enabled and touching:
             f = math.sqrt(float(force_lp_n @ force_lp_n))
             self._contact_dir[:] = -force_lp_n / f  # the surface pushes the hand out of it
+        if not self.could_brake(touching, in_contact, time_s):
             return self.brake_n
-        if cfg.gate == "proximity":  # the sensor sees a surface just left too
-            return self._proximity_brake(velocity_m_per_s, lambda_pos, contact_stiffness_n_per_m, time_s)
-        if in_contact:
-            dirs = [self._contact_dir] if self._contact_dir.any() else []
-        elif self.guarded:
-            dirs = self._approach_dirs
-        else:
+        assert lambda_pos is not None
+        if cfg.gate == "proximity":
+            elapsed = max(time_s - self._gap_time_s, 0.0)
+            for i in range(self._n_gaps):
+                if not math.isfinite(self._gaps[i]):
+                    continue
+                u = self._gap_dirs[i]
+                v_u = float(velocity_m_per_s @ u)
+                if v_u <= 0.0:
+                    continue
+                # the gap now: the reading minus what the TCP travelled since (the sensor runs slower)
+                gap = max(self._gaps[i] - v_u * elapsed, 0.0)
+                room = max(gap - cfg.proximity_margin_m, 0.0)
+                self._brake_toward(u, v_u, lambda_pos, contact_stiffness_n_per_m, room, True)
             return self.brake_n
+        dirs = [self._contact_dir] if in_contact else self._approach_dirs
         for u in dirs:
-            m = directional_mass_kg(lambda_pos, u)
-            bound = max(
-                cfg.min_speed_m_per_s,
-                touch_speed_limit_m_per_s(cfg.touch_force_n, contact_stiffness_n_per_m, m),
+            self._brake_toward(
+                u, float(velocity_m_per_s @ u), lambda_pos, contact_stiffness_n_per_m, 0.0, False
             )
-            self.speed_bound_m_per_s = min(self.speed_bound_m_per_s, bound)
-            v_u = float(velocity_m_per_s @ u)
-            if v_u > bound:
-                self.brake_n -= (m / cfg.braking_time_s) * (v_u - bound) * u
         return self.brake_n
 
-    def _proximity_brake(
-        self, velocity_m_per_s: np.ndarray, lambda_pos: np.ndarray, contact_stiffness: float, time_s: float
-    ) -> np.ndarray:
-        """Brake along each reading's direction to the profile sqrt(v_touch^2 + 2 a (gap - margin))."""
+    def _brake_toward(
+        self,
+        u: np.ndarray,
+        v_u: float,
+        lambda_pos: np.ndarray,
+        contact_stiffness: float,
+        room_m: float,
+        guard: bool,
+    ) -> None:
+        """Add the brake along unit ``u`` for a speed ``v_u`` toward a touch ``room_m`` away: the
+        bound is sqrt(v_touch^2 + 2 a room), v_touch = F / sqrt(k m) (ISO/TS 15066) at m = u^T
+        Lambda_p u; ``guard``: the tightest such direction becomes ``guard_dir``."""
         cfg = self.config
-        if time_s - self._surface_since_s >= cfg.surface_settle_s:
-            return self.brake_n  # resting on or pushing along a surface: no impact to come
-        elapsed = max(time_s - self._gap_time_s, 0.0)
-        for i in range(self._n_gaps):
-            if not math.isfinite(self._gaps[i]):
-                continue
-            u = self._gap_dirs[i]
-            v_u = float(velocity_m_per_s @ u)
-            if v_u <= 0.0:
-                continue
-            # the gap now: the reading minus what the TCP travelled since (the sensor runs slower)
-            gap = max(self._gaps[i] - v_u * elapsed, 0.0)
-            m = directional_mass_kg(lambda_pos, u)
-            v_touch = max(
-                cfg.min_speed_m_per_s, touch_speed_limit_m_per_s(cfg.touch_force_n, contact_stiffness, m)
-            )
-            room = max(gap - cfg.proximity_margin_m, 0.0)
-            bound = math.sqrt(v_touch * v_touch + 2.0 * cfg.braking_decel_m_per_s2 * room)
-            if bound < self.speed_bound_m_per_s:
-                self.speed_bound_m_per_s = bound
+        m = directional_mass_kg(lambda_pos, u)
+        v_touch = max(
+            cfg.min_speed_m_per_s, touch_speed_limit_m_per_s(cfg.touch_force_n, contact_stiffness, m)
+        )
+        bound = v_touch
+        if room_m > 0.0:
+            bound = math.sqrt(v_touch * v_touch + 2.0 * cfg.braking_decel_m_per_s2 * room_m)
+        if bound < self.speed_bound_m_per_s:
+            self.speed_bound_m_per_s = bound
+            if guard:
                 self.guard_dir = u
-            if v_u > bound:
-                self.brake_n -= (m / cfg.braking_time_s) * (v_u - bound) * u
-        return self.brake_n
+        if v_u > bound:
+            self.brake_n -= (m / cfg.braking_time_s) * (v_u - bound) * u
+
+    def cap_target(
+        self, target_m: np.ndarray, pos_m: np.ndarray, stiffness_n_per_m: np.ndarray, out: np.ndarray
+    ) -> np.ndarray:
+        """``target_m``, moved back so the spring (diagonal K) pushes toward ``guard_dir`` with at
+        most the touch force: near a surface the brake then only has the arm's momentum to take,
+        not the lead a blocked VLA keeps adding. ``target_m`` itself when nothing is guarded."""
+        u = self.guard_dir
+        if u is None:
+            return target_m
+        e_u = float((target_m - pos_m) @ u)
+        k_u = float(u @ (stiffness_n_per_m * u))
+        cap = self.config.touch_force_n / max(k_u, 1e-6)
+        if e_u <= cap:
+            return target_m
+        return np.subtract(target_m, (e_u - cap) * u, out=out)
 
 
 _AXES = np.eye(3)

@@ -101,9 +101,10 @@ class Env(Protocol):
         benchmark's per-step state updates)."""
         ...
 
-    def proximity_m(self, direction_base: np.ndarray) -> float:
+    def proximity_m(self, direction_base: np.ndarray) -> float | np.ndarray:
         """The wrist proximity sensor: the gap [m] from the hand to the next surface along
-        ``direction_base`` (base frame), ``inf`` beyond its range or where the backend has none
+        ``direction_base`` (3,) (base frame; a (k, 3) batch gives (k,) gaps from one sensor
+        read), ``inf`` beyond its range or where the backend has none
         (MuJoCo scenes and LIBERO: ``envs/proximity.py``; ManiSkill and a real arm without a
         wrist depth sensor: always ``inf``). Read by the approach limiter's proximity gate."""
         ...

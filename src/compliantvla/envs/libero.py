@@ -325,9 +325,13 @@ class LiberoEnv:
         self._env.env._post_process()
         self.step_count += 1
 
-    def proximity_m(self, direction_base: np.ndarray) -> float:
-        """The gap [m] from the hand to the next surface along ``direction_base`` (inf: none)."""
-        return self.proximity.gap_m(self.world_R_base @ direction_base)
+    def proximity_m(self, direction_base: np.ndarray) -> float | np.ndarray:
+        """The gap [m] from the hand to the next surface along ``direction_base`` (3,), or along
+        each row of a (k, 3) batch (inf: none)."""
+        d = np.asarray(direction_base, dtype=np.float64)
+        if d.ndim == 1:
+            return self.proximity.gap_m(self.world_R_base @ d)
+        return self.proximity.gaps_m(d @ self.world_R_base.T)
 
     # --- observation ---------------------------------------------------------------------------------
 

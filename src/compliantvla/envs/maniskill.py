@@ -390,9 +390,10 @@ class ManiSkillEnv:
     def end_step(self) -> None:
         self.step_count += 1
 
-    def proximity_m(self, direction_base: np.ndarray) -> float:
+    def proximity_m(self, direction_base: np.ndarray) -> float | np.ndarray:
         """No proximity sensor on this backend (SAPIEN ray casts are not wired): always ``inf``."""
-        return math.inf
+        d = np.asarray(direction_base)
+        return math.inf if d.ndim == 1 else np.full(len(d), math.inf)
 
     def _read_wrench(self) -> None:
         """Net contact wrench on hand + fingers (+ the task object while pinched), base frame."""

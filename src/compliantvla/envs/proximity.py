@@ -76,24 +76,28 @@ class MujocoProximity:
         """Bodies in contact with a finger: grasped (they move with the hand; a mug held by its
         handle touches one finger pad at a time) or pushed (the hand touches them already)."""
         m, d = self.model, self.data
-        held: set[int] = set()
-        for i in range(d.ncon):
-            c = d.contact[i]
-            b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
-            for finger, other in ((b1, b2), (b2, b1)):
-                if not self._robot[other] and self._finger[finger]:
-                    held.add(other)
-        return held
+        b1 = m.geom_bodyid[d.contact.geom1[: d.ncon]]
+        b2 = m.geom_bodyid[d.contact.geom2[: d.ncon]]
+        held = b2[self._finger[b1] & ~self._robot[b2]].tolist()
+        held += b1[self._finger[b2] & ~self._robot[b1]].tolist()
+        return set(held)
 
     def gap_m(self, direction: np.ndarray) -> float:
         """The gap along ``direction`` (world frame, any length > 0); ``inf`` beyond the range."""
+        return self._gap(direction, self.held_body_ids())
+
+    def gaps_m(self, directions: np.ndarray) -> np.ndarray:
+        """``gap_m`` along each row of ``directions`` (k, 3), from one look at what the hand holds."""
+        held = self.held_body_ids()
+        return np.array([self._gap(u, held) for u in directions], dtype=np.float64)
+
+    def _gap(self, direction: np.ndarray, held: set[int]) -> float:
         n = math.sqrt(float(direction @ direction))
         if not (n > 1e-9 and math.isfinite(n)):
             return math.inf
         d = self.data
         vec = self._vec
         np.divide(direction, n, out=vec)
-        held = self.held_body_ids()
         tcp = d.site_xpos[self.origin_site_id]
         # side origins: beside the TCP at each finger's lateral offset (across the closing axis)
         left = d.xpos[self._left_id]

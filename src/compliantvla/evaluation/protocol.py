@@ -124,7 +124,6 @@ class EpisodeStepper:
         # validated: "env" otherwise
         self.decisive = self.physics_monitor if cfg.violation_rate == "physics" else self.env_monitor
         self.adaptor: Adaptor | None = None
-        self._sense = None
         self.steps = 0
 
     def coach_input(self) -> CoachInput:
@@ -160,12 +159,10 @@ class EpisodeStepper:
                 adaptor_cfg = replace(adaptor_cfg, coach_lockstep_s=cfg.coach_lockstep_s)
             self.adaptor = Adaptor(self.coach, self.task.impedance_range, adaptor_cfg)
             self.adaptor.reset(env.robot_state(), self.coach_input)
-        # the wrist proximity sensor the approach limiter reads (inf where a backend has none)
-        self._sense = env.proximity_m if self.adaptor is not None else None
 
     def step(self, action: np.ndarray) -> RobotState:
         """Execute one action row (7,) for one env step; returns the robot state after it."""
-        env, adaptor, sense = self.env, self.adaptor, self._sense
+        env, adaptor = self.env, self.adaptor
         if adaptor is None:
             self.physics_monitor.update_many(env.step_baseline(action))
         else:
@@ -176,10 +173,10 @@ class EpisodeStepper:
             for _ in range(self.task.ticks_per_step):
                 s = env.robot_state()
                 phys_mon.update(s.wrench_base_n)
-                if sense is not None:
-                    dirs = adaptor.proximity_directions(s)
-                    if dirs is not None:
-                        adaptor.set_proximity([sense(u) for u in dirs], dirs, s.time_s)
+                # the wrist proximity sensor, read when the approach limiter asks (inf: none)
+                dirs = adaptor.proximity_directions(s)
+                if dirs is not None:
+                    adaptor.set_proximity(env.proximity_m(dirs), dirs, s.time_s)
                 env.apply(adaptor.tick(s), adaptor.gripper)
                 env.tick()
             env.end_step()

@@ -284,9 +284,11 @@ class FrankaScene:
         """Bookkeeping after an env step driven through the tick interface."""
         self.step_count += 1
 
-    def proximity_m(self, direction_base: np.ndarray) -> float:
-        """The gap [m] from the hand to the next surface along ``direction_base`` (inf: none)."""
-        return self.proximity.gap_m(direction_base)  # the base frame is the world frame here
+    def proximity_m(self, direction_base: np.ndarray) -> float | np.ndarray:
+        """The gap [m] from the hand to the next surface along ``direction_base`` (3,), or along
+        each row of a (k, 3) batch (inf: none); the base frame is the world frame here."""
+        d = np.asarray(direction_base, dtype=np.float64)
+        return self.proximity.gap_m(d) if d.ndim == 1 else self.proximity.gaps_m(d)
 
     def observe(self, images: bool = False) -> Observation:
         s = self.robot_state()
