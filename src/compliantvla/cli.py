@@ -428,7 +428,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def _explain_failures(args: argparse.Namespace, records: list[dict]) -> int:
     """Print each distinct reason an episode ended in ``error`` once (task, stage, seed, reason);
-    1 when every episode ended in error or the coach never answered a request, else 0."""
+    1 when any episode ended in error or the coach never answered a request, else 0."""
     errors = [r for r in records if r["outcome"] == "error"]
     counts = Counter(r["reason"] for r in errors)
     seen: set[str] = set()
@@ -445,6 +445,11 @@ def _explain_failures(args: argparse.Namespace, records: list[dict]) -> int:
     if records and len(errors) == len(records):
         print(f"compliantvla {args.cmd}: every episode ended in error", file=sys.stderr)
         return 1
+    code = 0
+    if errors:
+        n_err, n = len(errors), len(records)
+        print(f"compliantvla {args.cmd}: {n_err} of {n} episodes ended in error", file=sys.stderr)
+        code = 1
     stats = [r["coach_stats"] for r in records if r.get("coach_stats") and r["outcome"] != "error"]
     requests = sum(st.get("requests", 0) for st in stats)
     if requests and not sum(st.get("replies", 0) for st in stats):
@@ -462,7 +467,7 @@ def _explain_failures(args: argparse.Namespace, records: list[dict]) -> int:
             file=sys.stderr,
         )
         return 1
-    return 0
+    return code
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -15,7 +15,10 @@
 Accounting (``CoachStats``, per episode, in the results as ``coach_stats``): requests, replies,
 failures by kind (``failure_kind``: e.g. ``http_429``, ``timeout``, ``invalid_reply``), runner
 timeouts, late replies dropped, polls served by the fallback, replies whose gains the coach had to
-clamp into the range, latencies and tokens. Every accepted reply is also appended to
+clamp into the range, latencies and tokens; the env steps driven by each advice source
+(``steps_by_source``: ``coach``, ``stale_coach`` (the coach's last advice, older than
+``stale_after_s``), ``fallback``) and a request still in flight when the episode ended
+(``in_flight_at_end``, see ``finish``). Every accepted reply is also appended to
 ``CoachRunner.advice_log`` (``AdviceLogEntry``, one per delivered advice; the episode record's
 ``advice_log``, which ``coach.replay`` plays back).
 """
@@ -32,6 +35,9 @@ from typing import Any
 
 from compliantvla.coach.base import Advice, Coach, CoachInput
 
+# Where the advice that drove an env step came from (CoachStats.steps_by_source).
+ADVICE_SOURCES = ("coach", "stale_coach", "fallback")
+
 
 @dataclass
 class CoachStats:
@@ -47,9 +53,12 @@ class CoachStats:
     prompt_tokens: int = 0
     completion_tokens: int = 0
     clamped_replies: int = 0
+    steps_by_source: Counter = field(default_factory=Counter)  # env steps per ADVICE_SOURCES
+    in_flight_at_end: int = 0  # requests neither answered nor timed out when the episode ended
 
     def as_dict(self) -> dict:
         lat = sorted(self.latencies_s)
+        n_steps = sum(self.steps_by_source.values())
         return {
             "requests": self.requests,
             "replies": self.replies,
@@ -63,7 +72,17 @@ class CoachStats:
             "prompt_tokens": self.prompt_tokens,
             "completion_tokens": self.completion_tokens,
             "clamped_replies": self.clamped_replies,
+            "in_flight_at_end": self.in_flight_at_end,
+            "steps_by_source": {k: int(self.steps_by_source[k]) for k in ADVICE_SOURCES},
+            "share_by_source": {
+                k: (self.steps_by_source[k] / n_steps if n_steps else 0.0) for k in ADVICE_SOURCES
+            },
         }
+
+    def driver(self) -> str:
+        """The advice source that drove most env steps (``coach`` on a tie; ``fallback`` if none)."""
+        coach_steps = self.steps_by_source["coach"] + self.steps_by_source["stale_coach"]
+        return "coach" if coach_steps and coach_steps >= self.steps_by_source["fallback"] else "fallback"
 
 
 @dataclass(frozen=True)
@@ -141,6 +160,7 @@ class CoachRunner:
         min_latency_s: float = 0.05,
         wall_clock: Callable[[], float] = time.monotonic,
         lockstep_s: float = 0.0,
+        stale_after_s: float | None = None,
     ) -> None:
         self.coach = coach
         self.fallback = fallback
@@ -148,6 +168,8 @@ class CoachRunner:
         self.timeout_s = timeout_s
         self.grace_s = grace_s
         self.min_latency_s = min_latency_s
+        # advice older than this missed at least one scheduled refresh: "stale" (default 2 periods)
+        self.stale_after_s = 2.0 * period_s if stale_after_s is None else stale_after_s
         self._wall = wall_clock
         # >0 only in simulation for coaches that declare ``deterministic = True`` (see ``poll``).
         self.lockstep_s = lockstep_s if getattr(coach, "deterministic", False) else 0.0
@@ -265,18 +287,31 @@ class CoachRunner:
     def advice_age_s(self, time_s: float) -> float | None:
         return None if self.latest is None else time_s - self.latest.time_s
 
+    def finish(self, time_s: float) -> None:
+        """End the episode: collect a reply that is ready, count one still in flight and abandon it
+        (its thread may finish later; the answer is dropped)."""
+        if self._pending is not None:
+            self.poll(time_s)
+        if self._pending is not None:
+            self.stats.in_flight_at_end += 1
+            self._pending = None
+
     def current(self, time_s: float, make_input: Callable[[], CoachInput]) -> tuple[Advice | None, bool]:
-        """The advice to use now and whether it is the fallback's.
+        """The advice to use now and whether it is the fallback's; called once per env step, it
+        counts the step in ``stats.steps_by_source``.
 
         Fallback when the latest valid advice is older than ``grace_s`` (or there is none yet and
-        the first request has been outstanding longer than ``grace_s``).
+        the first request has been outstanding longer than ``grace_s``). ``None`` (no advice yet, the
+        first request within its grace): the caller keeps the advice it started from, the
+        fallback's (``Adaptor.reset``), and the step counts as the fallback's.
         """
         age = self.advice_age_s(time_s)
-        if age is not None and age <= self.grace_s:
+        steps = self.stats.steps_by_source
+        if age is not None and (age <= self.grace_s or self.fallback is None):
+            steps["stale_coach" if age > self.stale_after_s + 1e-9 else "coach"] += 1
             return self.latest, False
-        if self.fallback is None:
-            return self.latest, False
-        if age is None and time_s < self.grace_s:
+        steps["fallback"] += 1
+        if self.fallback is None or (age is None and time_s < self.grace_s):
             return None, False
         self.stats.fallback_polls += 1
         advice = self.fallback.advise(make_input())

@@ -9,6 +9,14 @@ physics-rate (1 kHz) verdict is recorded beside it (``force_violation_physics``)
 Outcomes: ``success``, ``force_violation``, ``timeout``, ``error`` (a policy, coach-independent
 runtime or input failure; the reason is recorded) and ``task_failure`` (the task's own failure
 rule, e.g. the box tipped).
+
+Graceful end: when the policy is lost mid-episode (a dropped server, a bad reply), the arm is not
+left where the last row sent it. For ``hold_on_error_s`` (0.5 s) both stages step zero-motion rows
+(the gripper as last commanded): the baseline's own controller, or the adaptor's VIC with its
+current compliance, holds the pose and brakes the arm; the force monitors keep judging. The
+trace marks these steps (``hold``), the record says how fast the TCP moved when the policy was lost
+and when the hold ended (``hold_start_speed_m_per_s``, ``hold_end_speed_m_per_s``); the outcome is
+``error`` with the policy's reason.
 """
 
 from __future__ import annotations
@@ -64,9 +72,13 @@ class ProtocolConfig:
     # (min, max) [N/m]: the coach's impedance range instead of the task's (e.g. the paper's
     # real-world ranges, R1 800-1000, R2 400-600); None: the task's
     impedance_range_n_per_m: tuple[float, float] | None = None
+    # after the policy is lost mid-episode: zero-motion rows for this long before the episode ends
+    hold_on_error_s: float = 0.5
 
     def __post_init__(self) -> None:
         check_choice("ProtocolConfig.violation_rate", self.violation_rate, VIOLATION_RATES)
+        if not (self.hold_on_error_s >= 0.0):
+            raise ValueError(f"ProtocolConfig.hold_on_error_s must be >= 0 s, got {self.hold_on_error_s}")
 
 
 def _trace_buffers(n: int) -> dict[str, Any]:
@@ -92,7 +104,41 @@ def _trace_buffers(n: int) -> dict[str, Any]:
         "proximity_gap_m": np.full(n, np.inf),  # the proximity sensor's shortest gap (inf: none)
         "lead_bound_m": np.zeros((n, 3)),
         "in_contact": np.zeros(n, dtype=bool),
+        "hold": np.zeros(n, dtype=bool),  # a zero-motion step after the policy was lost
     }
+
+
+def _record_step(tr: dict[str, Any], i: int, s: RobotState, action: np.ndarray, adaptor, base_k) -> None:
+    """Write env step ``i`` into the trace buffers."""
+    tr["time_s"][i] = s.time_s
+    tr["wrench_n"][i] = s.wrench_base_n
+    tr["ee_pos_m"][i] = s.tcp_pos_base_m
+    tr["ee_rotvec_rad"][i] = mat_to_rotvec(s.tcp_rot_base)
+    tr["gripper"][i] = float(action[6])
+    if adaptor is not None:
+        tr["stiffness_n_per_m"][i] = adaptor.k_final
+        tr["damping_ns_per_m"][i] = adaptor.gains.damping_ns_per_m
+        tr["alpha"][i] = adaptor.alpha
+        tr["target_pos_m"][i] = adaptor.target_pos_base_m
+        tr["phase"][i] = adaptor.phase.value if adaptor.phase else ""
+        tr["coach_stiffness_n_per_m"][i] = adaptor.coach_stiffness_n_per_m
+        tr["filtered_stiffness_n_per_m"][i] = adaptor.filtered_stiffness_n_per_m
+        tr["rot_stiffness_nm_per_rad"][i] = adaptor.gains.rot_stiffness_nm_per_rad
+        tr["rot_damping_nms_per_rad"][i] = adaptor.gains.rot_damping_nms_per_rad
+        tr["effective_mass_kg"][i] = adaptor.m_eff
+        tr["tank_energy_j"][i] = adaptor.tank.energy_j
+        tr["speed_bound_m_per_s"][i] = adaptor.approach.speed_bound_m_per_s
+        tr["proximity_gap_m"][i] = adaptor.approach.gap_m
+        tr["lead_bound_m"][i] = adaptor.target.lead_bound_m
+        tr["in_contact"][i] = adaptor.in_contact
+    elif base_k is not None:
+        tr["stiffness_n_per_m"][i] = base_k.stiffness_n_per_m
+        tr["damping_ns_per_m"][i] = base_k.damping_ns_per_m
+        tr["target_pos_m"][i] = s.tcp_pos_base_m
+
+
+def _tcp_speed_m_per_s(s: RobotState) -> float:
+    return float(np.linalg.norm(s.jac_base[:3] @ s.dq_rad_per_s))
 
 
 class EpisodeStepper:
@@ -217,7 +263,8 @@ def run_episode(
     """
     ep = EpisodeStepper(env, stage, coach, config)
     cfg, task, max_steps = ep.config, ep.task, ep.max_steps
-    trace = _trace_buffers(max_steps)
+    hold_steps_max = round(cfg.hold_on_error_s * task.control_hz)
+    trace = _trace_buffers(max_steps + hold_steps_max)
     frames: dict[str, list] = {"time_s": [], "wrist": [], "overview": []}
     wall0 = time.perf_counter()
 
@@ -232,7 +279,11 @@ def run_episode(
     needs_images = bool(getattr(policy, "needs_images", False))
     base_k = env.baseline_gains
     outcome, reason = Outcome.TIMEOUT, f"no success within {max_steps} env steps"
-    steps = 0
+    steps = hold_steps = 0
+    lost: BaseException | None = None
+    last_action = np.zeros(7)
+    hold_start_speed = hold_end_speed = None
+    hold_error = ""
 
     def observe() -> Any:
         return env.observe(images=needs_images)
@@ -246,35 +297,15 @@ def run_episode(
                 lag = pace_t0 + step * step_period_s - time.perf_counter()
                 if lag > 0:
                     time.sleep(lag)
-            action = executor.next_action(observe)
+            try:
+                action = executor.next_action(observe)
+            except Exception as err:  # the policy is lost: hold the arm before the episode ends
+                lost = err
+                break
             s = ep.step(action)
             steps = step + 1
-            tr = trace
-            tr["time_s"][step] = s.time_s
-            tr["wrench_n"][step] = s.wrench_base_n
-            tr["ee_pos_m"][step] = s.tcp_pos_base_m
-            tr["ee_rotvec_rad"][step] = mat_to_rotvec(s.tcp_rot_base)
-            tr["gripper"][step] = float(action[6])
-            if adaptor is not None:
-                tr["stiffness_n_per_m"][step] = adaptor.k_final
-                tr["damping_ns_per_m"][step] = adaptor.gains.damping_ns_per_m
-                tr["alpha"][step] = adaptor.alpha
-                tr["target_pos_m"][step] = adaptor.target_pos_base_m
-                tr["phase"][step] = adaptor.phase.value if adaptor.phase else ""
-                tr["coach_stiffness_n_per_m"][step] = adaptor.coach_stiffness_n_per_m
-                tr["filtered_stiffness_n_per_m"][step] = adaptor.filtered_stiffness_n_per_m
-                tr["rot_stiffness_nm_per_rad"][step] = adaptor.gains.rot_stiffness_nm_per_rad
-                tr["rot_damping_nms_per_rad"][step] = adaptor.gains.rot_damping_nms_per_rad
-                tr["effective_mass_kg"][step] = adaptor.m_eff
-                tr["tank_energy_j"][step] = adaptor.tank.energy_j
-                tr["speed_bound_m_per_s"][step] = adaptor.approach.speed_bound_m_per_s
-                tr["proximity_gap_m"][step] = adaptor.approach.gap_m
-                tr["lead_bound_m"][step] = adaptor.target.lead_bound_m
-                tr["in_contact"][step] = adaptor.in_contact
-            elif base_k is not None:
-                tr["stiffness_n_per_m"][step] = base_k.stiffness_n_per_m
-                tr["damping_ns_per_m"][step] = base_k.damping_ns_per_m
-                tr["target_pos_m"][step] = s.tcp_pos_base_m
+            last_action = action
+            _record_step(trace, step, s, action, adaptor, base_k)
             if cfg.frame_every_steps and step % cfg.frame_every_steps == 0:
                 imgs = env.render()
                 if imgs:
@@ -285,16 +316,37 @@ def run_episode(
             if ended is not None:
                 outcome, reason = ended
                 break
+        if lost is not None:
+            hold_start_speed = _tcp_speed_m_per_s(env.robot_state())
+            if steps:  # a policy lost before the first row left the arm at rest: nothing to hold
+                row = np.zeros(7)
+                row[6] = last_action[6]
+                try:
+                    for i in range(steps, steps + hold_steps_max):
+                        if cfg.realtime:
+                            lag = pace_t0 + i * step_period_s - time.perf_counter()
+                            if lag > 0:
+                                time.sleep(lag)
+                        s = ep.step(row)
+                        _record_step(trace, i, s, row, adaptor, base_k)
+                        trace["hold"][i] = True
+                        hold_steps += 1
+                except Exception as err:  # the policy's reason stays first; the hold's is added
+                    hold_error = f"; the hold ended after {hold_steps} steps: {type(err).__name__}: {err}"
+            hold_end_speed = _tcp_speed_m_per_s(env.robot_state())
+            raise lost
     except PolicyError as err:
-        outcome, reason = Outcome.ERROR, f"policy: {err}"
+        outcome, reason = Outcome.ERROR, f"policy: {err}{hold_error}"
     except Exception as err:  # a run never crashes the evaluation; the reason is recorded
-        outcome, reason = Outcome.ERROR, f"{type(err).__name__}: {err}"
+        outcome, reason = Outcome.ERROR, f"{type(err).__name__}: {err}{hold_error}"
     finally:
         chunk_stats = executor.summary(steps)  # before close(): that may wait for a late reply
         executor.close()
+        if adaptor is not None:  # a coach request still out is counted, not lost
+            adaptor.runner.finish(env.robot_state().time_s)
 
     for key, val in trace.items():
-        trace[key] = val[:steps]
+        trace[key] = val[: steps + hold_steps]
     record = {
         "task": task.task_id,
         "stage": stage,
@@ -314,7 +366,12 @@ def run_episode(
         "time_to_success_s": float(trace["time_s"][-1]) if outcome is Outcome.SUCCESS and steps else None,
         "wall_s": time.perf_counter() - wall0,
         "policy": getattr(policy, "name", type(policy).__name__),
-        "coach": adaptor.coach.name if adaptor else "none",
+        # what drove the episode's gains: the coach, or its fallback when that gave most advice
+        "coach": _driving_coach(adaptor) if adaptor else "none",
+        "coach_configured": adaptor.coach.name if adaptor else "none",
+        "hold_steps": hold_steps,
+        "hold_start_speed_m_per_s": hold_start_speed,
+        "hold_end_speed_m_per_s": hold_end_speed,
         "policy_metadata": getattr(policy, "metadata", None),
         **chunk_stats,
     }
@@ -327,6 +384,13 @@ def run_episode(
         record["controller_nonfinite_events"] = adaptor.controller.nonfinite_events
         record["stiffness_by_phase"] = stiffness_by_phase(trace)
     return record, trace, frames
+
+
+def _driving_coach(adaptor: Adaptor) -> str:
+    runner = adaptor.runner
+    if runner.stats.driver() == "coach" or runner.fallback is None:
+        return adaptor.coach.name
+    return f"fallback:{getattr(runner.fallback, 'name', type(runner.fallback).__name__)}"
 
 
 def stiffness_by_phase(trace: dict) -> dict[str, dict]:

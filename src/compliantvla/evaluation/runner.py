@@ -8,6 +8,8 @@ written to ``out/traces/<task>_<stage>_<seed>.npz``.
 from __future__ import annotations
 
 import os
+import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -107,6 +109,26 @@ def _run_block(
     return out
 
 
+PARENT_WATCH_PERIOD_S = 0.2  # how often a pool worker checks that the evaluation is still alive
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """Pool-worker initializer: exit as soon as the evaluation process is gone.
+
+    A ``kill -9`` of ``eval`` gives its workers no signal: they would run their queued episodes and
+    then idle forever. A daemon thread sees the worker re-parented (``getppid`` changes) within
+    ``PARENT_WATCH_PERIOD_S`` and ends the process at once (no cleanup is owed: the results were the
+    parent's to write).
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_WATCH_PERIOD_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
+
+
 def load_trace(path: str | os.PathLike) -> dict:
     with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
@@ -132,7 +154,9 @@ def run_eval(
             records.extend(_run_block(task, stage, block, cfg, trace_dir, on_episode))
     else:
         # One seed per job keeps the progress bar live; envs are rebuilt per job (~0.3 s).
-        with ProcessPoolExecutor(max_workers=cfg.workers) as pool:
+        with ProcessPoolExecutor(
+            max_workers=cfg.workers, initializer=_exit_with_parent, initargs=(os.getpid(),)
+        ) as pool:
             futs = [pool.submit(_run_block, t, s, [seed], cfg, trace_dir) for t, s, b in blocks for seed in b]
             for fut in as_completed(futs):
                 recs = fut.result()
