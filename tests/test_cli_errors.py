@@ -46,15 +46,39 @@ def _cli(*args: str, env: dict[str, str] | None = None, timeout: float = 120) ->
     )
 
 
+def _truncate(path: Path) -> None:
+    """Keep the first half of a real file: what a copy cut short or a full disk leaves."""
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
 @pytest.fixture(scope="module")
 def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A folder with a file in it (for --out on a file) and a 64x64 PNG."""
+    """A folder with a file in it (for --out on a file), a 64x64 PNG, and bad input files: real
+    .npz files cut in half (a replay, a frames.npz, a run's trace.npz), JSON broken on line 2 (a
+    replay, a results.json), a text file named .npz, and an episode recorded with no advice."""
     import numpy as np
     from PIL import Image
+
+    from compliantvla.policies.replay import save_replay
 
     d = tmp_path_factory.mktemp("cli_errors")
     (d / "a_file.txt").write_text("not a folder\n")
     Image.fromarray(np.zeros((64, 64, 3), np.uint8)).save(d / "cam.png")
+    _truncate(save_replay(d / "cut.npz", [np.zeros((10, 7))] * 20))
+    (d / "text.npz").write_text("not a zip archive\n")
+    (d / "broken.json").write_text('{"chunks": [\n  [[0, 0, 0, 0, 0, 0, 1]],,\n]}\n')
+    frames = np.zeros((4, 32, 32, 3), np.uint8)
+    np.savez(d / "frames_cut.npz", time_s=np.arange(4.0), wrist=frames, overview=frames)
+    _truncate(d / "frames_cut.npz")
+    (d / "cut_run").mkdir()
+    np.savez_compressed(d / "cut_run" / "trace.npz", time_s=np.arange(500.0), wrench_n=np.zeros((500, 6)))
+    _truncate(d / "cut_run" / "trace.npz")
+    (d / "broken_eval").mkdir()
+    (d / "broken_eval" / "results.json").write_text('{"meta": {},\n  "episodes": [}\n')
+    no_advice = {"task": "R1", "stage": "adaptor", "seed": 0, "advice_log": []}
+    (d / "no_advice.json").write_text(json.dumps({"meta": {}, "episode": no_advice}))
+    (d / "no_advice_eval.json").write_text(json.dumps({"meta": {}, "episodes": [no_advice]}))
     return d
 
 
@@ -174,6 +198,94 @@ CASES = [
         ["eval", *FAST, "--coach", "replay", "--coach-replay", "{tmp}/m.json", "--out", "{tmp}/o"],
         2,
         "m.json",
+        {},
+    ),
+    # bad files: each names the file and the problem, exit 2 (not BadZipFile's traceback)
+    (
+        "run: replay npz cut in half",
+        ["run", "--task", "R1", "--policy", "replay:{tmp}/cut.npz", "--out", "{tmp}/o"],
+        2,
+        "replay file {tmp}/cut.npz: not a readable .npz (BadZipFile",
+        {},
+    ),
+    (
+        "eval: replay npz cut in half",
+        ["eval", "--tasks", "R1", *FAST, "--policy", "replay:{tmp}/cut.npz", "--out", "{tmp}/o"],
+        2,
+        "replay file {tmp}/cut.npz: not a readable .npz",
+        {},
+    ),
+    (
+        "serve: replay npz cut in half",
+        ["serve", "--policy", "replay:{tmp}/cut.npz", "--port", "{port}"],
+        2,
+        "replay file {tmp}/cut.npz: not a readable .npz",
+        {},
+    ),
+    (
+        "serve: replay npz that is text",
+        ["serve", "--policy", "replay:{tmp}/text.npz", "--port", "{port}"],
+        2,
+        "replay file {tmp}/text.npz: not an .npz (no zip header",
+        {},
+    ),
+    (
+        "serve: replay JSON broken",
+        ["serve", "--policy", "replay:{tmp}/broken.json", "--port", "{port}"],
+        2,
+        "replay file {tmp}/broken.json: invalid JSON at line 2 column 27",
+        {},
+    ),
+    (
+        "coach: frames.npz cut in half",
+        ["coach", "--instruction", "wipe", "--force", "0,0,-8", "--frames", "{tmp}/frames_cut.npz"],
+        2,
+        "--frames {tmp}/frames_cut.npz: not a readable .npz",
+        {},
+    ),
+    (
+        "plot: trace.npz cut in half",
+        ["plot", "{tmp}/cut_run"],
+        2,
+        "trace file {tmp}/cut_run/trace.npz: not a",
+        {},
+    ),
+    (
+        "plot: results.json broken",
+        ["plot", "{tmp}/broken_eval"],
+        2,
+        "results file {tmp}/broken_eval/results.json: invalid JSON at line 2 column 16",
+        {},
+    ),
+    (
+        "coach replay: JSON broken",
+        ["eval", *FAST, "--coach", "replay", "--coach-replay", "{tmp}/broken.json", "--out", "{tmp}/o"],
+        2,
+        "advice recording {tmp}/broken.json: invalid JSON at line 2 column 27",
+        {},
+    ),
+    (
+        "coach replay: nothing recorded (run)",
+        [
+            "run",
+            "--task",
+            "R1",
+            "--coach",
+            "replay",
+            "--coach-replay",
+            "{tmp}/no_advice.json",
+            "--out",
+            "{tmp}/o",
+        ],
+        2,
+        "{tmp}/no_advice.json: the recorded episode R1 adaptor seed 0 has an empty advice_log",
+        {},
+    ),
+    (
+        "coach replay: nothing recorded (eval)",
+        ["eval", "--tasks", "R1", *FAST, "--coach", "replay", "--coach-replay", "{tmp}/no_advice_eval.json"],
+        2,
+        "nothing to replay",
         {},
     ),
     (
@@ -341,6 +453,7 @@ CASES = [
 def test_user_error_is_one_line(work: Path, argv: list[str], code: int, phrase: str, env: dict) -> None:
     port = str(_free_port())
     args = [a.replace("{tmp}", str(work)).replace("{port}", port) for a in argv]
+    phrase = phrase.replace("{tmp}", str(work))
     proc = _cli(*args, env=env)
     assert proc.returncode == code, (proc.returncode, proc.stderr[-3000:])
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]

@@ -386,11 +386,12 @@ def test_server_text_error_raises_policy_error_then_reconnects() -> None:
             client.infer({"prompt": "x"})
         assert not client.connected  # openpi servers close after an error
         assert client.infer({"prompt": "x"}).horizon == 10  # next call reconnects
-        # like openpi, the server closes with 1011 right after the text frame
+        # like openpi, the server closes with 1011 right after the text frame (one line, not
+        # openpi's traceback: tests/test_exposure.py)
         with websockets_sync_client.connect(server.url, compression=None) as ws:
             ws.recv()  # metadata
             ws.send(b"\xc1")  # not msgpack
-            assert "Traceback" in ws.recv()
+            assert ws.recv().startswith("RequestError: request is not a valid msgpack frame")
             with pytest.raises(ConnectionClosed) as closed:
                 ws.recv(timeout=2)
             assert closed.value.rcvd is not None and closed.value.rcvd.code == 1011

@@ -135,3 +135,25 @@ def test_replay_in_pool_workers_picks_each_seed(tmp_path: Path):
         assert {tuple(e["stiffness_n_per_m"]) for e in r["advice_log"]} == {
             (400.0 + 100 * r["seed"], 401.0 + 100 * r["seed"], 402.0 + 100 * r["seed"])
         }
+
+
+def test_nothing_to_replay_is_an_error_not_a_substitute(tmp_path: Path):
+    """An empty recording fails where the coach is built; before, an empty ReplayCoach was falsy
+    (``__len__`` 0), and the adaptor's ``coach or RuleCoach()`` ran the rule coach in its place."""
+    with pytest.raises(ReplayError, match="nothing to replay"):
+        ReplayCoach([])
+    (tmp_path / "empty_list.json").write_text("[]")
+    with pytest.raises(ReplayError, match=r"empty_list\.json: the advice recording is empty"):
+        load_advice_log(tmp_path / "empty_list.json")
+    episode = {"task": "R2", "stage": "adaptor", "seed": 3, "advice_log": []}
+    (tmp_path / "episode.json").write_text(json.dumps({"episode": episode}))
+    with pytest.raises(ReplayError, match="recorded episode R2 adaptor seed 3 has an empty advice_log"):
+        build_coach(CoachSpec(kind="replay", replay_path=str(tmp_path / "episode.json")), "R2", 3)
+    assert bool(ReplayCoach([_entry(0.0, 500.0)]))  # a coach object is never falsy
+
+
+def test_broken_recording_names_file_line_and_column(tmp_path: Path):
+    path = tmp_path / "episode.json"
+    path.write_text('{"episode":\n  {"advice_log": [}}\n')
+    with pytest.raises(ReplayError, match=r"episode\.json: invalid JSON at line 2 column 19"):
+        load_advice_log(path)

@@ -16,6 +16,8 @@ from compliantvla.evaluation.report import (
     flatten_record,
     load_results,
     print_table,
+    read_json,
+    read_npz,
     to_jsonable,
     write_results,
 )
@@ -195,6 +197,40 @@ def test_load_results_rejects_other_json(tmp_path: Path) -> None:
     p.write_text(json.dumps([1, 2]))
     with pytest.raises(ValueError):
         load_results(p)
+
+
+def test_bad_files_are_one_line_naming_the_file(tmp_path: Path) -> None:
+    """Truncated, corrupted (a member's bytes flipped: the error comes on read, not on open)
+    and not-a-zip .npz files, and JSON broken on line 2: ValueError with the path, never BadZipFile."""
+    arrays = {"time_s": np.arange(300.0), "wrench_n": np.ones((300, 6))}
+    np.savez_compressed(tmp_path / "z.npz", **arrays)
+    np.savez(tmp_path / "u.npz", **arrays)
+    good = {name: (tmp_path / name).read_bytes() for name in ("z.npz", "u.npz")}
+    assert set(read_npz(tmp_path / "z.npz")) == set(arrays)
+    (tmp_path / "cut.npz").write_bytes(good["z.npz"][: len(good["z.npz"]) // 2])
+    for name, data in good.items():
+        flipped = bytearray(data)
+        flipped[200:260] = bytes(b ^ 0xFF for b in flipped[200:260])
+        (tmp_path / f"flipped_{name}").write_bytes(bytes(flipped))
+    (tmp_path / "text.npz").write_text("hello")
+    (tmp_path / "empty.npz").write_bytes(b"")
+    for name, phrase in [
+        ("cut.npz", "not a readable .npz (BadZipFile"),
+        ("flipped_z.npz", "not a readable .npz ("),  # CRC or zlib error, by where the flip lands
+        ("flipped_u.npz", "not a readable .npz (BadZipFile: Bad CRC-32"),
+        ("text.npz", "not an .npz (no zip header"),
+        ("empty.npz", "not an .npz (no zip header"),
+    ]:
+        with pytest.raises(ValueError) as err:
+            read_npz(tmp_path / name, "trace file")
+        assert str(err.value).startswith(f"trace file {tmp_path / name}: {phrase}"), err.value
+        assert "\n" not in str(err.value)
+    (tmp_path / "results.json").write_text('{"meta": {},\n "episodes": [1,, 2]}')
+    with pytest.raises(ValueError, match=r"results file .*results\.json: invalid JSON at line 2 column 17"):
+        load_results(tmp_path)
+    (tmp_path / "latin1.json").write_bytes(b'{"a": "\xe9"}')
+    with pytest.raises(ValueError, match=r"latin1\.json: not UTF-8 text"):
+        read_json(tmp_path / "latin1.json")
 
 
 def test_default_console_without_tty_does_not_squeeze(

@@ -186,8 +186,10 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--coach-model", default=None, help="openai: model name (default gpt-4o-mini)")
     p.add_argument(
         "--coach-api-key-env",
-        default="OPENAI_API_KEY",
-        help="openai: environment variable holding the API key (the key is never written anywhere)",
+        default=None,
+        metavar="VAR",
+        help="openai: environment variable holding the API key, sent to --coach-base-url (default: "
+        "OPENAI_API_KEY, sent to api.openai.com only; the key is never written anywhere)",
     )
     p.add_argument(
         "--coach-mode", default="two_step", choices=["two_step", "combined"], help="openai: 2 prompts or 1"
@@ -575,13 +577,15 @@ def _coach_images(args: argparse.Namespace) -> dict[str, np.ndarray]:
             raise UserError(
                 f"--frames {args.frames}: no such file (a `compliantvla run` folder's frames.npz)"
             )
-        with np.load(path) as data:
-            if not {"wrist", "overview"} <= set(data.files):
-                raise UserError(f"--frames {path}: not a frames.npz (needs 'wrist' and 'overview')")
-            n = len(data["wrist"])
-            if not -n <= args.frame_index < n:
-                raise UserError(f"--frame-index {args.frame_index}: {path} holds {n} frames")
-            images = {key: np.asarray(data[key][args.frame_index]) for key in ("wrist", "overview")}
+        from compliantvla.evaluation.report import read_npz
+
+        data = read_npz(path, "--frames")  # a truncated file: one line naming it, not BadZipFile
+        if not {"wrist", "overview"} <= set(data):
+            raise UserError(f"--frames {path}: not a frames.npz (needs 'wrist' and 'overview')")
+        n = len(data["wrist"])
+        if not -n <= args.frame_index < n:
+            raise UserError(f"--frame-index {args.frame_index}: {path} holds {n} frames")
+        images = {key: np.asarray(data[key][args.frame_index]) for key in ("wrist", "overview")}
     for key in ("wrist", "overview"):
         path = getattr(args, key)
         if path:
@@ -666,7 +670,7 @@ def cmd_coach(args: argparse.Namespace) -> int:
 
 def _stage_traces(folder: Path, task: str, seed: int, stages) -> dict:
     """The traces of one task and seed that hold at least one step, by stage."""
-    from compliantvla.evaluation.runner import load_trace
+    from compliantvla.evaluation.plots import load_trace  # a bad file: one line naming it
 
     traces = {}
     for stage in stages:
@@ -680,7 +684,7 @@ def _stage_traces(folder: Path, task: str, seed: int, stages) -> dict:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from compliantvla.evaluation import plots, report
-    from compliantvla.evaluation.runner import load_trace
+    from compliantvla.evaluation.plots import load_trace  # a bad file: one line naming it
 
     src = Path(args.results)
     if not src.is_dir():
@@ -774,7 +778,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default="offline", choices=["offline", "rules", "scenario", "openai"])
     p.add_argument("--base-url", default=None, help="openai: server URL (default api.openai.com)")
     p.add_argument("--model", default="gpt-4o-mini")
-    p.add_argument("--api-key-env", default="OPENAI_API_KEY", help="openai: variable holding the key")
+    p.add_argument(
+        "--api-key-env",
+        default=None,
+        metavar="VAR",
+        help="openai: variable holding the key, sent to --base-url (default: OPENAI_API_KEY, "
+        "sent to api.openai.com only)",
+    )
     p.add_argument("--mode", default="two_step", choices=["two_step", "combined"], help="openai: prompts")
     p.add_argument("--instruction", required=True)
     p.add_argument(

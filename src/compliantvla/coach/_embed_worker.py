@@ -9,6 +9,9 @@ Protocol (one JSON object per line): on start the worker prints ``{"ready": true
 is loaded, or ``{"error": "..."}`` and exits. Then for each request line ``{"texts": [...]}`` it
 prints ``{"embeddings": [[...], ...]}`` (L2-normalized, one row per text). It exits when its stdin
 closes. Run as ``python -m compliantvla.coach._embed_worker``.
+
+Its environment is the scrubbed one ``coach.library.helper_environment`` builds (Python, locale,
+thread limits, caches; no API keys or tokens): it runs third-party model code and needs no secrets.
 """
 
 from __future__ import annotations

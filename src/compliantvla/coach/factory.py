@@ -4,6 +4,10 @@
 key stays in the environment variable named by ``api_key_env``), so it pickles to pool workers and
 is safe to write into results. ``build_coach(spec, task, seed)`` makes the coach there.
 
+Which key goes where is ``coach.vlm.route_api_key``'s decision: with ``api_key_env`` None (no
+``--coach-api-key-env``) ``OPENAI_API_KEY`` goes to api.openai.com only; another ``base_url`` gets a
+key only when its variable is named explicitly.
+
 Kinds (``COACH_KINDS``):
 
 ==============  ===============================================================================
@@ -39,7 +43,9 @@ class CoachSpec:
     kind: str = "offline"
     base_url: str | None = None  # openai: None means api.openai.com
     model: str | None = None  # openai: None means gpt-4o-mini
-    api_key_env: str = "OPENAI_API_KEY"  # openai: the variable holding the key (the key is never stored)
+    # openai: the variable holding the key (the key is never stored); None: OPENAI_API_KEY, and only
+    # for api.openai.com (an explicit variable is sent to base_url, whatever host it names)
+    api_key_env: str | None = None
     mode: str = "two_step"  # openai: "two_step" (the paper) or "combined" (formats.COACH_MODES)
     timeout_s: float | None = None  # openai: budget of one advise() call; None: VLMCoachConfig's
     replay_path: str | None = None  # replay: the recording
@@ -62,10 +68,13 @@ class CoachSpec:
         if self.kind == "offline":
             out["offline"] = DEFAULT_OFFLINE
         if self.kind == "openai":
+            from compliantvla.coach.vlm import route_api_key
+
+            base_url = self.base_url or "https://api.openai.com/v1"
             out.update(
-                base_url=self.base_url or "https://api.openai.com/v1",
+                base_url=base_url,
                 model=self.model or "gpt-4o-mini",
-                api_key_env=self.api_key_env,
+                api_key_env=route_api_key(base_url, self.api_key_env).env,  # the one really read
                 mode=self.mode,
                 timeout_s=self.timeout_s,
             )

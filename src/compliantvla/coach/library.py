@@ -29,7 +29,9 @@ backends, chosen by ``method``:
   downloaded). Cosine similarity. The model (~7 s load) runs in one helper process per process
   that needs it, started lazily and shared by all retrievers (``load_embedding_model``): the torch
   stack cannot be imported into a process that has rendered with Mesa's EGL (it segfaults), and
-  evaluation workers render.
+  evaluation workers render. The helper gets a scrubbed environment (``helper_environment``: what
+  Python, the locale and the thread pools need, never API keys or tokens): it runs third-party
+  model code and has no use for the coach's or the policy server's secrets.
 - ``"tfidf"``: TF-IDF over lower-cased, crudely stemmed words of the examples plus the entry's
   keywords, cosine similarity; numpy only.
 - ``"auto"`` (default): ``"embed"`` when the package imports, else ``"tfidf"``.
@@ -54,6 +56,7 @@ import subprocess
 import sys
 import threading
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -193,7 +196,7 @@ def load_library(path: str | os.PathLike[str] | None = None) -> ScenarioLibrary:
         return _packaged_library()
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, ValueError) as err:  # ValueError: bad JSON (line and column) or not UTF-8
         raise LibraryError(f"cannot read scenario library {path}: {err}") from err
     return ScenarioLibrary.from_dict(data)
 
@@ -206,6 +209,44 @@ def _packaged_library() -> ScenarioLibrary:
 
 # --------------------------------------------------------------------------------------------------
 # Embeddings (optional)
+
+# What the embedding helper inherits (``helper_environment``): Python's own variables, the locale,
+# thread-count limits, temp and cache folders. Everything else (API keys, tokens, cloud
+# credentials, whatever the user's shell holds) stays behind.
+HELPER_ENV_NAMES: frozenset[str] = frozenset(
+    {
+        "PATH", "HOME", "USER", "LOGNAME", "TZ", "LANG", "LANGUAGE", "TMPDIR", "TEMP", "TMP",
+        "PYTHONPATH", "PYTHONHOME", "PYTHONNOUSERSITE", "PYTHONDONTWRITEBYTECODE", "PYTHONHASHSEED",
+        "VIRTUAL_ENV", "CONDA_PREFIX", "LD_LIBRARY_PATH", "DYLD_LIBRARY_PATH",
+        "SYSTEMROOT", "WINDIR", "COMSPEC", "PATHEXT",  # Windows: Python does not start without them
+        "XDG_CACHE_HOME", "HF_HOME", "HF_HUB_CACHE", "HUGGINGFACE_HUB_CACHE", "TRANSFORMERS_CACHE",
+        "SENTENCE_TRANSFORMERS_HOME", "TORCH_HOME", "VECLIB_MAXIMUM_THREADS", "NUMEXPR_MAX_THREADS",
+    }
+)  # fmt: skip
+HELPER_ENV_PREFIXES: tuple[str, ...] = ("LC_",)  # locale categories
+HELPER_ENV_SUFFIXES: tuple[str, ...] = ("_NUM_THREADS",)  # OMP_, MKL_, OPENBLAS_, NUMEXPR_, ...
+# a safety net under the allowlist: a name that looks like a secret never passes
+_SECRET_NAME = re.compile(r"KEY|TOKEN|SECRET|PASSW|CREDENTIAL|AUTH|COOKIE|SESSION", re.IGNORECASE)
+
+
+def helper_environment(environ: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment for the embedding helper: the allowed names of ``environ`` (default
+    ``os.environ``), no secret-looking ones, plus offline and unbuffered settings."""
+    environ = os.environ if environ is None else environ
+    env = {
+        name: value
+        for name, value in environ.items()
+        if (
+            name in HELPER_ENV_NAMES
+            or name.startswith(HELPER_ENV_PREFIXES)
+            or name.endswith(HELPER_ENV_SUFFIXES)
+        )
+        and not _SECRET_NAME.search(name)
+    }
+    # the model ships in the wheel: never download; unbuffered: the protocol is line by line
+    env.update(HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1", PYTHONUNBUFFERED="1")
+    return env
+
 
 EMBED_START_TIMEOUT_S = 180.0  # model load in the helper process (about 7 s warm, more when cold)
 EMBED_REQUEST_TIMEOUT_S = 60.0
@@ -222,7 +263,7 @@ class EmbeddingClient:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._owner_pid = os.getpid()
-        env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
+        env = helper_environment()  # no keys or tokens: see HELPER_ENV_NAMES
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "compliantvla.coach._embed_worker"],
             stdin=subprocess.PIPE,

@@ -15,6 +15,10 @@ How it answers: by episode time. ``advise(inp)`` returns the latest recorded ent
 times and gets the same answers, one env step after asking, as the runner delivers them). Before the
 first recorded entry it raises ``ReplayError``, which the runner counts as a failure (the fallback
 coach answers then, as it did in the recorded episode). The recorded latency is not re-enacted.
+
+A recording with nothing to replay (an empty ``advice_log``, e.g. a baseline-stage or coach-less
+episode) is a ``ReplayError`` when the coach is built, never a silent substitute: rerunning it would
+otherwise be the fallback coach's episode under the replay coach's name.
 """
 
 from __future__ import annotations
@@ -55,9 +59,16 @@ def load_advice_log(
     """
     try:
         doc = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
+    except json.JSONDecodeError as err:  # name the file and where its JSON breaks
+        raise ReplayError(
+            f"cannot read the advice recording {path}: invalid JSON at line {err.lineno} column "
+            f"{err.colno}: {err.msg}"
+        ) from None
+    except (OSError, UnicodeDecodeError) as err:
         raise ReplayError(f"cannot read the advice recording {path}: {err}") from err
     if isinstance(doc, list):
+        if not doc:
+            raise ReplayError(f"{path}: the advice recording is empty: nothing to replay")
         return list(doc)
     candidates = [e for e in _episodes(doc) if isinstance(e.get("advice_log"), list)]
     if len(candidates) > 1:  # a single recorded episode is used as it is, whatever task and seed
@@ -73,7 +84,16 @@ def load_advice_log(
         raise ReplayError(
             f"{path}: {len(candidates)} recorded adaptor episodes with an advice_log match {what}; need one"
         )
-    return list(candidates[0]["advice_log"])
+    entries = list(candidates[0]["advice_log"])
+    if not entries:
+        episode = candidates[0]
+        which = " ".join(str(episode[k]) for k in ("task", "stage") if k in episode)
+        seed = f" seed {episode['seed']}" if "seed" in episode else ""
+        raise ReplayError(
+            f"{path}: the recorded episode{' ' + which if which else ''}{seed} has an empty advice_log: "
+            "nothing to replay (record an adaptor-stage episode with a coach)"
+        )
+    return entries
 
 
 class ReplayCoach:
@@ -83,6 +103,8 @@ class ReplayCoach:
     deterministic: bool = True  # instant and in-process: eval may run it in lockstep
 
     def __init__(self, entries: Sequence[Mapping[str, Any]], name: str = "replay") -> None:
+        if not entries:
+            raise ReplayError("the advice recording is empty: nothing to replay")
         parsed = []
         for i, e in enumerate(entries):
             try:
@@ -112,6 +134,11 @@ class ReplayCoach:
 
     def __len__(self) -> int:
         return len(self._advice)
+
+    def __bool__(self) -> bool:
+        # a coach object is always "there": with only __len__, Python would call an empty one falsy,
+        # and ``coach or RuleCoach()`` (adaptor.py) would swap in the rule coach without a word
+        return True
 
     def advise(self, inp: CoachInput) -> Advice:
         """The latest recorded advice requested at or before ``inp.time_s``; raises ReplayError before it."""

@@ -51,14 +51,20 @@ every ``advise``, also a failed one (then ``error`` is set, and the same info ri
 ``CoachReplyError.call_info``). With several threads calling one coach, use ``advise_with_info``.
 
 The API key is read from the environment variable named by ``api_key_env`` when the coach is built;
-it is never stored in the config, in results or in logs. A local server (any host other than
-api.openai.com) needs no key: a placeholder is sent.
+it is never stored in the config, in results or in logs. Where it goes (``route_api_key``): with
+``api_key_env`` unset (None, the default) the key in ``OPENAI_API_KEY`` goes to api.openai.com only;
+any other base URL gets the placeholder ``"not-needed"``, so pointing the coach at a vLLM/Ollama
+host (or a typo'd one) does not hand it your OpenAI key. To send a key to another server, name its
+variable explicitly (``--coach-api-key-env VAR``; ``VAR`` may be ``OPENAI_API_KEY``). A key about
+to travel over plain ``http://`` to a host that is not this machine (loopback) is sent, after one
+warning line in the log (once per process and host).
 """
 
 from __future__ import annotations
 
 import base64
 import io
+import ipaddress
 import json
 import logging
 import os
@@ -86,6 +92,7 @@ DEFAULT_DAMPING_FRACTION = 0.15  # D = 0.15 K when the model gives no D
 DAMPING_FRACTION_BAND: tuple[float, float] = (0.10, 0.20)  # the paper's "D 10-20 % of K"
 LOCAL_API_KEY_PLACEHOLDER = "not-needed"  # sent to servers that need no key
 OPENAI_HOSTS: frozenset[str] = frozenset({"api.openai.com"})
+DEFAULT_API_KEY_ENV = "OPENAI_API_KEY"  # read when api_key_env is None, for OPENAI_HOSTS only
 _IMAGE_LABELS = {"wrist": "Image 1, wrist camera:", "overview": "Image 2, overview camera:"}
 
 
@@ -384,7 +391,8 @@ class VLMCoachConfig:
 
     base_url: str = "https://api.openai.com/v1"
     model: str = "gpt-4o-mini"
-    api_key_env: str | None = "OPENAI_API_KEY"  # name of the environment variable holding the key
+    # the variable holding the key; None: OPENAI_API_KEY, sent to api.openai.com only (route_api_key)
+    api_key_env: str | None = None
     mode: str = "two_step"  # one of MODES
     image_max_side_px: int | None = 224  # images are shrunk (aspect kept) to this longest side; None: as is
     jpeg_quality: int = 85  # 1..95
@@ -450,6 +458,61 @@ def _is_openai_host(base_url: str) -> bool:
     return (urlparse(base_url).hostname or "").lower() in OPENAI_HOSTS
 
 
+def is_loopback_host(host: str) -> bool:
+    """Whether ``host`` is this machine: ``localhost`` (and ``*.localhost``), 127.0.0.0/8, ``::1``."""
+    host = host.strip("[]").lower()
+    if host == "localhost" or host.endswith(".localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a name: it could resolve anywhere
+        return False
+
+
+@dataclass(frozen=True)
+class ApiKeyRoute:
+    """Which environment variable's key a coach sends to its base URL (``route_api_key``).
+
+    ``env``: the variable to read; None: send no key (the placeholder). ``warning``: one line to log
+    before the key is sent (plain HTTP to another machine), else None.
+    """
+
+    env: str | None
+    warning: str | None = None
+
+
+def route_api_key(base_url: str, api_key_env: str | None) -> ApiKeyRoute:
+    """Decide where a key may go: only to the host it was meant for (see the module docstring).
+
+    ``api_key_env`` None (or empty) means "not chosen": ``OPENAI_API_KEY``, and only for
+    api.openai.com. A variable named explicitly is the user saying this server gets that key.
+    """
+    url = urlparse(base_url)
+    host = (url.hostname or "").lower()
+    if api_key_env:
+        env = api_key_env
+    elif host in OPENAI_HOSTS:
+        env = DEFAULT_API_KEY_ENV
+    else:
+        return ApiKeyRoute(env=None)
+    warning = None
+    if url.scheme.lower() == "http" and not is_loopback_host(host):
+        warning = (
+            f"compliantvla: warning: sending the API key in {env} over plain HTTP to {host} (not this "
+            "machine): anyone on the network path can read it; use https"
+        )
+    return ApiKeyRoute(env=env, warning=warning)
+
+
+_WARNED: set[str] = set()  # warnings already logged in this process (one per host, not per episode)
+
+
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        logger.warning("%s", message)
+
+
 def _says_json_schema_unsupported(err: Exception) -> bool:
     text = f"{err} {getattr(err, 'body', '')}".lower()
     return any(word in text for word in ("response_format", "json_schema", "structured output"))
@@ -472,9 +535,11 @@ class VLMCoach:
         self.config = config or VLMCoachConfig()
         self.name = f"vlm:{self.config.model}"
         self._openai = openai
+        api_key = self._resolve_api_key()
+        self._sends_key = api_key != LOCAL_API_KEY_PLACEHOLDER  # for the hint on a 401
         self._client = openai.OpenAI(
             base_url=self.config.base_url,
-            api_key=self._resolve_api_key(),
+            api_key=api_key,
             timeout=self.config.timeout_s,
             max_retries=0,
         )
@@ -558,13 +623,15 @@ class VLMCoach:
     # ----------------------------------------------------------------------------------------------
 
     def _resolve_api_key(self) -> str:
-        env = self.config.api_key_env
-        key = os.environ.get(env) if env else None
+        route = route_api_key(self.config.base_url, self.config.api_key_env)
+        key = os.environ.get(route.env) if route.env else None
         if key:
+            if route.warning:
+                _warn_once(route.warning)
             return key
         if _is_openai_host(self.config.base_url):
             raise ValueError(
-                f"the environment variable {env or '(api_key_env unset)'} holds no API key, "
+                f"the environment variable {route.env or DEFAULT_API_KEY_ENV} holds no API key, "
                 f"and {self.config.base_url} needs one"
             )
         return LOCAL_API_KEY_PLACEHOLDER
@@ -601,7 +668,14 @@ class VLMCoach:
         ]
 
     def _transport_error(self, kind: str, err: Exception) -> CoachReplyError:
-        return CoachReplyError(f"{self.name}: {kind} request failed ({type(err).__name__}): {err}")
+        hint = ""
+        if getattr(err, "status_code", None) == 401 and not self._sends_key:
+            # keys go only where they were meant to (route_api_key): say how to send one
+            hint = (
+                " (no API key was sent to this server; name the variable holding its key with "
+                "--coach-api-key-env, or api_key_env)"
+            )
+        return CoachReplyError(f"{self.name}: {kind} request failed ({type(err).__name__}): {err}{hint}")
 
     def _messages(self, prompt: str, images: list[tuple[str, str]]) -> list[dict[str, Any]]:
         content: list[dict[str, Any]] = [{"type": "text", "text": prompt}]

@@ -37,6 +37,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from compliantvla.evaluation.metrics import wilson_interval
+from compliantvla.evaluation.report import read_npz
 from compliantvla.formats import STAGES, Stage
 
 FORCE_LIMIT_N = 30.0
@@ -69,6 +70,15 @@ def _check_trace(trace: Mapping[str, Any]) -> int:
     if np.asarray(trace["wrench_n"]).reshape(n, -1).shape[1] < 3:
         raise ValueError("trace['wrench_n'] needs at least the 3 force columns")
     return n
+
+
+def load_trace(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """A trace saved as ``.npz`` (``run``'s trace.npz, ``eval``'s traces/*.npz), read for plotting.
+
+    A truncated or corrupt file is a ``ValueError`` naming it (the CLI's one-line error, exit 2);
+    ``plot_trace`` checks the keys.
+    """
+    return read_npz(path, "trace file")
 
 
 def phase_spans(time_s: np.ndarray, phase: Sequence[str]) -> list[tuple[str, float, float]]:

@@ -65,8 +65,12 @@ class PolicySpec:
             )
         if self.kind == "replay" and not self.replay_path:
             raise ValueError("--policy replay needs --policy-replay PATH")
-        if self.kind == "replay" and not os.path.isfile(self.replay_path or ""):
-            raise ValueError(f"replay file {self.replay_path} does not exist")
+        if self.kind == "replay":  # read it now: a missing, truncated or bad file fails here, in one
+            from compliantvla.policies.replay import load_replay  # line, not in every worker
+
+            if not os.path.isfile(self.replay_path or ""):
+                raise ValueError(f"replay file {self.replay_path} does not exist")
+            load_replay(self.replay_path or "")
         if self.kind == "module":  # a malformed spec or a missing module fails here, not in a worker
             import importlib.util
 

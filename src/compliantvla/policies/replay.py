@@ -2,8 +2,9 @@
 
 A :class:`ReplayPolicy` ignores its observations and answers the recorded chunks in order; after the
 last one it raises :class:`PolicyError` ("replay exhausted"). ``reset`` rewinds to the first chunk,
-so each episode replays the same recording. Served with ``compliantvla serve replay:PATH`` it runs
-through the file once (the openpi protocol has no reset).
+so each episode replays the same recording. Served with ``compliantvla serve --policy replay:PATH``
+each connection gets its own cursor (:meth:`ReplayPolicy.for_connection`) and runs through the file
+once (the openpi protocol has no reset): one client never advances another's replay.
 
 File formats (an ordered list of chunks; each chunk is (horizon, 7) in the action layout of
 :mod:`compliantvla.policies.base`: ``[dx, dy, dz, drx, dry, drz, gripper]``, scaled units;
@@ -25,7 +26,10 @@ Write either with :func:`save_replay`.
 
 from __future__ import annotations
 
+import copy
 import json
+import zipfile
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -50,16 +54,26 @@ def _validated(chunks: Sequence[Any], source: str) -> list[np.ndarray]:
     return out
 
 
-def load_replay(path: str | Path) -> tuple[list[np.ndarray], dict[str, Any]]:
-    """Read a replay file (``.json`` or ``.npz``): returns (chunks, meta)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"replay file {path} does not exist")
-    meta: dict[str, Any] = {}
-    if path.suffix == ".npz":
+def _json_error(path: Path, err: json.JSONDecodeError, what: str = "") -> ValueError:
+    """One line naming the file and where its JSON breaks (the CLI prints it as the error)."""
+    where = f"line {err.lineno} column {err.colno}"
+    return ValueError(f"replay file {path}: {what}invalid JSON at {where}: {err.msg}")
+
+
+def _read_npz(path: Path) -> tuple[list[Any], dict[str, Any]]:
+    meta_text: str | None = None
+    # the members are read inside the try: a file whose directory survived but whose data did not
+    # (cut mid-member, flipped bytes) fails only on read (zlib.error, EOFError, BadZipFile: CRC)
+    with open(path, "rb") as f:  # numpy reads a non-zip file as .npy or pickle: say what it is not
+        head = f.read(4)
+    if not head.startswith(b"PK"):
+        raise ValueError(
+            f"replay file {path}: not an .npz (no zip header: empty, cut at the start or another format)"
+        )
+    try:
         with np.load(path, allow_pickle=False) as data:
             if "meta_json" in data.files:
-                meta = json.loads(str(data["meta_json"]))
+                meta_text = str(data["meta_json"])
             if "chunks" in data.files:
                 raw: list[Any] = list(data["chunks"])
             else:
@@ -67,17 +81,53 @@ def load_replay(path: str | Path) -> tuple[list[np.ndarray], dict[str, Any]]:
                     (name for name in data.files if name.startswith("chunk_")), key=lambda n: int(n[6:])
                 )
                 raw = [data[name] for name in names]
+    except (zipfile.BadZipFile, zlib.error, EOFError, KeyError) as err:
+        raise ValueError(
+            f"replay file {path}: not a readable .npz ({type(err).__name__}: {err}; truncated or corrupt?)"
+        ) from None
+    except ValueError as err:  # a member numpy would have to unpickle, a bad header or member name
+        raise ValueError(f"replay file {path}: not a readable .npz ({err})") from None
+    meta: dict[str, Any] = {}
+    if meta_text is not None:
+        try:
+            meta = json.loads(meta_text)
+        except json.JSONDecodeError as err:
+            raise _json_error(path, err, "meta_json: ") from None
+    return raw, meta
+
+
+def load_replay(path: str | Path) -> tuple[list[np.ndarray], dict[str, Any]]:
+    """Read a replay file (``.json`` or ``.npz``): returns (chunks, meta).
+
+    A file that cannot be read is a ``ValueError`` (``FileNotFoundError`` when missing) whose one
+    line names the file and the problem: the CLI prints it as is, with exit code 2.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"replay file {path} does not exist")
+    meta: dict[str, Any] = {}
+    if path.suffix == ".npz":
+        raw, meta = _read_npz(path)
     elif path.suffix == ".json":
-        doc = json.loads(path.read_text())
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as err:
+            raise _json_error(path, err) from None
+        except UnicodeDecodeError as err:
+            raise ValueError(f"replay file {path}: not UTF-8 text (byte {err.start}: {err.reason})") from None
         if isinstance(doc, dict):
-            if doc.get("format", REPLAY_FORMAT) != REPLAY_FORMAT or "chunks" not in doc:
+            if doc.get("format", REPLAY_FORMAT) != REPLAY_FORMAT or not isinstance(doc.get("chunks"), list):
                 raise ValueError(f"{path}: not a {REPLAY_FORMAT} file (needs a 'chunks' list)")
-            meta = dict(doc.get("meta") or {})
+            meta = doc.get("meta") or {}
             raw = doc["chunks"]
-        else:
+        elif isinstance(doc, list):
             raw = doc
+        else:
+            raise ValueError(f"{path}: not a {REPLAY_FORMAT} file (needs a 'chunks' list)")
     else:
         raise ValueError(f"replay file must end in .json or .npz, got {path}")
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: the replay meta must be a JSON object, got {type(meta).__name__}")
     return _validated(raw, str(path)), meta
 
 
@@ -119,6 +169,16 @@ class ReplayPolicy:
         """Load a ``.json`` or ``.npz`` replay file (see the module docstring)."""
         chunks, meta = load_replay(path)
         return cls(chunks, name=f"replay:{Path(path).name}", meta=meta)
+
+    def for_connection(self) -> ReplayPolicy:
+        """A copy with its own cursor at the first chunk, for one server connection.
+
+        ``PolicyServer`` calls this per connection, so clients do not advance each other's replay.
+        The chunk arrays are shared, not copied: nothing writes them (``infer`` answers copies).
+        """
+        fresh = copy.copy(self)
+        fresh._next = 0
+        return fresh
 
     @property
     def remaining(self) -> int:

@@ -5,8 +5,11 @@ Protocol, as openpi's ``WebsocketPolicyServer`` (``src/openpi/serving/websocket_
 - on connect the server sends the metadata (one binary msgpack frame);
 - per binary request frame (a msgpack observation dict) it answers one binary frame, the policy's
   reply plus ``"server_timing": {"infer_ms", "prev_total_ms"}``;
-- if anything fails (undecodable request, ``policy.infer`` raising, unencodable reply) it sends the
-  traceback as a text frame and closes the connection with code 1011 (internal error);
+- if anything fails (undecodable request, a request that is not a map, ``policy.infer`` raising,
+  an unencodable reply) it sends a text frame and closes the connection with code 1011 (internal
+  error). openpi sends ``traceback.format_exc()`` there; this server sends one line,
+  ``"<ExceptionType>: <message>"``, with no traceback and no source paths (what a client learns of
+  the server's code), and logs the traceback on the server side for policy failures;
 - ``GET /healthz`` answers ``200 OK`` (no API key needed), for load balancers and readiness checks.
 
 Beyond openpi: with ``api_key`` set, the websocket handshake must carry ``Authorization: Api-Key
@@ -19,6 +22,12 @@ The served policy's ``infer`` receives the decoded request dict (for openpi clie
 either an :class:`ActionChunk` (sent as ``{"actions": (H, 7) float64}``) or a dict, sent as is.
 Calls to ``infer`` are serialised with a lock: policies need not be thread-safe, and, as in openpi's
 single-event-loop server, one connection's inference never overlaps another's.
+
+Per-connection state: each connection is served by its own policy object, so one client cannot
+advance (or reset) another's. With ``policy_factory`` the server calls it once per connection; with
+a ``policy`` that has a ``for_connection()`` method (``ReplayPolicy``: its own replay cursor) the
+server calls that; any other ``policy`` is shared by every connection, as in openpi (a model with
+no per-client state, loaded once).
 """
 
 from __future__ import annotations
@@ -28,7 +37,7 @@ import http
 import logging
 import threading
 import time
-import traceback
+from collections.abc import Callable
 from typing import Any
 
 from compliantvla.formats import ActionChunk
@@ -39,12 +48,52 @@ from compliantvla.policies.openpi import DEFAULT_MAX_FRAME_BYTES
 logger = logging.getLogger(__name__)
 
 _CLOSE_INTERNAL_ERROR = 1011
-_ERROR_CLOSE_REASON = "Internal server error. Traceback included in previous frame."
+_ERROR_CLOSE_REASON = "Internal server error. Error included in previous frame."
+_MAX_ERROR_CHARS = 500  # one line, bounded: a hostile frame must not make the server echo megabytes
+
+
+class RequestError(ValueError):
+    """A request frame the protocol does not allow (text, not msgpack, not a map): the client's fault."""
 
 
 def load_policy_spec(spec: str) -> Any:
-    """Build the policy a ``replay:PATH`` or ``MODULE:FACTORY`` spec names (``factory.load_named_policy``)."""
+    """Build the policy a ``replay:PATH`` or ``MODULE:FACTORY`` spec names (``factory.load_named_policy``).
+
+    Built once, when the server starts (a model loads once); served per connection as the module
+    docstring says (a replay gets a cursor per connection through ``for_connection``)."""
     return load_named_policy(spec)
+
+
+def error_line(exc: BaseException) -> str:
+    """What a client is told of a failure: ``"<ExceptionType>: <message>"`` on one bounded line.
+
+    Never the traceback (openpi sends ``traceback.format_exc()``, which names the server's source
+    files and code lines); the exception's own message is kept, squeezed onto one line.
+    """
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= _MAX_ERROR_CHARS else text[: _MAX_ERROR_CHARS - 3] + "..."
+
+
+def per_connection_factory(policy: Any) -> Callable[[], Any]:
+    """The factory a served ``policy`` gives each connection: ``policy.for_connection`` when it has
+    one (per-client state, e.g. a replay cursor), else the shared ``policy`` itself."""
+    fork = getattr(policy, "for_connection", None)
+    if callable(fork):
+        return fork
+    return lambda: policy
+
+
+def _decode_request(message: str | bytes) -> dict[str, Any]:
+    if isinstance(message, str):
+        raise RequestError("expected a binary msgpack frame, got a text frame")
+    try:
+        obs = msgpack_numpy.unpackb(message)
+    except Exception as exc:  # msgpack's own errors, and numpy's for a bad array payload
+        detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        raise RequestError(f"request is not a valid msgpack frame ({detail})") from None
+    if not isinstance(obs, dict):
+        raise RequestError(f"request must be a msgpack map (the observation dict), got {type(obs).__name__}")
+    return obs
 
 
 def _reply_dict(result: Any) -> dict[str, Any]:
@@ -65,26 +114,36 @@ class PolicyServer:
 
     Foreground use (``compliantvla serve``): ``PolicyServer(policy, host="0.0.0.0").serve_forever()``.
 
+    Per connection: ``policy_factory()`` when given, else ``policy.for_connection()`` when ``policy``
+    has it, else ``policy`` itself (shared); see the module docstring.
+
     Args:
-        policy: an object with ``infer(dict) -> ActionChunk | dict``.
+        policy: an object with ``infer(dict) -> ActionChunk | dict``; may be None with ``policy_factory``.
         host: interface to bind.
         port: TCP port; 0 picks a free one (read it from ``.port`` after ``start``).
         api_key: when set, clients must send ``Authorization: Api-Key <key>``.
         metadata: the first frame every client receives; default ``{"policy_name": policy.name}``.
         max_frame_bytes: largest request frame accepted (``None``: unlimited, like openpi).
+        policy_factory: called once per connection for that connection's own policy.
     """
 
     def __init__(
         self,
-        policy: Any,
+        policy: Any = None,
         host: str = "127.0.0.1",
         port: int = 8000,
         api_key: str | None = None,
         metadata: dict[str, Any] | None = None,
         *,
         max_frame_bytes: int | None = DEFAULT_MAX_FRAME_BYTES,
+        policy_factory: Callable[[], Any] | None = None,
     ) -> None:
+        if policy is None and policy_factory is None:
+            raise ValueError("PolicyServer needs a policy or a policy_factory")
+        if policy is None:
+            policy = policy_factory()  # one instance up front: its name for the metadata
         self.policy = policy
+        self._policy_factory = policy_factory or per_connection_factory(policy)
         self.host = host
         self.port = int(port)
         self.api_key = api_key
@@ -176,18 +235,22 @@ class PolicyServer:
         peer = connection.remote_address  # unavailable once the socket is closed
         logger.info("connection from %s opened", peer)
         try:
+            try:
+                policy = self._policy_factory()  # this connection's own (see the module docstring)
+            except Exception as exc:
+                logger.exception("policy for the connection from %s could not be built", peer)
+                self._fail(connection, exc)
+                return
             connection.send(self._metadata_frame)
             prev_total_s: float | None = None
             while True:
                 message = connection.recv()
                 start_s = time.monotonic()
                 try:
-                    if isinstance(message, str):
-                        raise TypeError("expected a binary msgpack frame, got a text frame")
-                    obs = msgpack_numpy.unpackb(message)
+                    obs = _decode_request(message)
                     infer_start_s = time.monotonic()
                     with self._infer_lock:
-                        result = self.policy.infer(obs)
+                        result = policy.infer(obs)
                     infer_s = time.monotonic() - infer_start_s
                     reply = _reply_dict(result)
                     timing = {"infer_ms": infer_s * 1000.0}
@@ -196,12 +259,21 @@ class PolicyServer:
                         timing["prev_total_ms"] = prev_total_s * 1000.0
                     reply["server_timing"] = timing
                     frame = msgpack_numpy.packb(reply)
-                except Exception:
+                except RequestError as exc:  # the client's fault: one log line, no traceback
+                    logger.warning("bad request from %s: %s", peer, exc)
+                    self._fail(connection, exc)
+                    return
+                except Exception as exc:  # the policy's (or its reply's): the operator wants the traceback
                     logger.exception("policy server request from %s failed", peer)
-                    connection.send(traceback.format_exc())
-                    connection.close(code=_CLOSE_INTERNAL_ERROR, reason=_ERROR_CLOSE_REASON)
+                    self._fail(connection, exc)
                     return
                 connection.send(frame)
                 prev_total_s = time.monotonic() - start_s
         except ConnectionClosed:
             logger.info("connection from %s closed", peer)
+
+    @staticmethod
+    def _fail(connection: Any, exc: BaseException) -> None:
+        """openpi's error answer (a text frame, then close 1011), with one line instead of a traceback."""
+        connection.send(error_line(exc))
+        connection.close(code=_CLOSE_INTERNAL_ERROR, reason=_ERROR_CLOSE_REASON)
