@@ -211,6 +211,7 @@ def test_cli_run_with_replay_and_openpi_server(tmp_path) -> None:
     rec = json.loads((out / "episode.json").read_text())["episode"]
     assert rec["outcome"] == "timeout" and rec["steps"] == 10, rec["reason"]
     assert rec["policy"] == "openpi" and rec["policy_metadata"] == metadata
+    assert rec["policy_served"] == "pi05_libero-standin"  # the served policy's own name
     assert rec["chunking"] == "prefetch" and rec["policy_requests"] >= 2
 
 

@@ -373,6 +373,7 @@ def run_episode(
         "hold_start_speed_m_per_s": hold_start_speed,
         "hold_end_speed_m_per_s": hold_end_speed,
         "policy_metadata": getattr(policy, "metadata", None),
+        "policy_served": _served_policy_name(policy),
         **chunk_stats,
     }
     record["task_metrics"] = env.task_metrics()
@@ -384,6 +385,21 @@ def run_episode(
         record["controller_nonfinite_events"] = adaptor.controller.nonfinite_events
         record["stiffness_by_phase"] = stiffness_by_phase(trace)
     return record, trace, frames
+
+
+SERVED_NAME_KEYS = ("policy_name", "name", "model", "checkpoint")  # metadata keys naming the model
+
+
+def _served_policy_name(policy: Policy) -> str | None:
+    """The name a policy server gave its own policy in its metadata frame (openpi's server sends the
+    checkpoint's ``policy_metadata``; ``compliantvla serve`` sends ``policy_name``); None if none."""
+    meta = getattr(policy, "metadata", None)
+    if isinstance(meta, dict):
+        for key in SERVED_NAME_KEYS:
+            value = meta.get(key)
+            if isinstance(value, str) and value:
+                return value
+    return None
 
 
 def _driving_coach(adaptor: Adaptor) -> str:
