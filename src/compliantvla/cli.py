@@ -19,14 +19,18 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 import numpy as np
 
 from compliantvla import __version__
 from compliantvla.coach.factory import COACH_KINDS
+from compliantvla.config_cli import Configs, add_knob_args, config_meta, explicit_dests, resolve
 from compliantvla.formats import APPROACH_GATES, STAGES, Stage
 from compliantvla.tasks import TASK_IDS
+
+if TYPE_CHECKING:
+    from compliantvla.policies.factory import PolicySpec
 
 
 class UserError(Exception):
@@ -36,6 +40,28 @@ class UserError(Exception):
     def __init__(self, message: str, code: int = 2) -> None:
         super().__init__(message)
         self.code = code
+
+
+_TASK_LIST = ", ".join(TASK_IDS)
+_KNOBS_USAGE = "%(prog)s [flags below] [--SECTION.FIELD VALUE ...] [--config FILE]"
+_KNOBS_HELP = (
+    "Every config knob is also a flag --SECTION.FIELD (the field's name, - for _) and a key of a "
+    "--config file; the hand-written flags above the groups set the knobs named in their help. "
+    f"Known tasks: {_TASK_LIST}."
+)
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Help with each hand-written flag's default (not where it is None/off, or the text says)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        shown_already = "default" in text or any(default is v for v in (None, False, argparse.SUPPRESS))
+        if action.option_strings and not shown_already:
+            shown = ",".join(f"{v:g}" for v in default) if isinstance(default, tuple) else default
+            text += f" (default: {shown})".replace("%", "%%")
+        return text
 
 
 class _Parser(argparse.ArgumentParser):
@@ -103,39 +129,16 @@ def _out_dir(text: str, flag: str = "--out") -> Path:
     return out
 
 
-def _protocol(args: argparse.Namespace):
-    from compliantvla.adaptor import AdaptorConfig
-    from compliantvla.evaluation.protocol import ProtocolConfig
-    from compliantvla.motion import ApproachConfig, MotionConfig
-    from compliantvla.policies.chunking import ChunkingConfig
-
-    if not args.force_limit > 0:
-        raise UserError(f"--force-limit must be > 0 N, got {args.force_limit:g}")
-    # validates --replan-steps/--lookahead-steps/--blend-steps here, not in every worker
-    ChunkingConfig(
-        replan_steps=args.replan_steps, lookahead_steps=args.lookahead_steps, blend_steps=args.blend_steps
-    )
-    return ProtocolConfig(
-        force_limit_n=args.force_limit,
-        violation_rate=args.violation_rate,
-        replan_steps=args.replan_steps,
-        lookahead_steps=args.lookahead_steps,
-        blend_steps=args.blend_steps,
-        max_env_steps=args.max_steps,
-        frame_every_steps=getattr(args, "frames_every", 0),
-        realtime=args.realtime,
-        impedance_range_n_per_m=args.impedance_range,
-        adaptor=AdaptorConfig(
-            force_limit_n=args.force_limit,
-            coach_period_s=args.coach_period,
-            coach_timeout_s=args.coach_timeout,
-            coach_grace_s=args.coach_grace,
-            motion=MotionConfig(enabled=args.motion_target, feedforward=args.feedforward),
-            approach=ApproachConfig(
-                enabled=args.approach_limit is not None, gate=args.approach_limit or "command"
-            ),
-        ),
-    )
+def _configs(args: argparse.Namespace) -> Configs:
+    """The effective protocol/adaptor, coach and policy configs of ``eval``/``run``: the dataclass
+    defaults, the ``--config`` file, the hand-written flags and the ``--section.field`` flags
+    (``config_cli.resolve``; built once per namespace, a bad value is a one-line error)."""
+    cfgs = getattr(args, "configs", None)
+    if cfgs is None:
+        if not args.force_limit > 0:  # before the file: the flag's own message, as always
+            raise UserError(f"--force-limit must be > 0 N, got {args.force_limit:g}")
+        cfgs = args.configs = resolve(args, getattr(args, "given", set()))
+    return cfgs
 
 
 def _severities(text: str) -> tuple[float, ...]:
@@ -273,43 +276,41 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="with --motion-target: damp the velocity error against the target's ramp, not the velocity",
     )
-
-
-def _coach_spec(args: argparse.Namespace):
-    """The ``--coach*`` flags as a CoachSpec (plain values; the coach itself is built per episode)."""
-    from compliantvla.coach.factory import CoachSpec
-
-    return CoachSpec(
-        kind=args.coach,
-        base_url=args.coach_base_url,
-        model=args.coach_model,
-        api_key_env=args.coach_api_key_env,
-        mode=args.coach_mode,
-        timeout_s=args.coach_timeout,
-        replay_path=args.coach_replay,
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="knobs from a TOML file ([adaptor], [adaptor.approach], [protocol], [coach], [policy] "
+        "tables of field = value), or JSON (the same nesting; a results.json or episode.json gives "
+        "the config its run recorded); flags given override it",
     )
+    add_knob_args(p)
 
 
 def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
-    adaptor = _protocol(args).adaptor
+    cfgs = _configs(args)
+    protocol, adaptor = cfgs.protocol, cfgs.adaptor
     meta = {
         "compliantvla_version": __version__,
         "command": " ".join(sys.argv),
-        "policy": _policy_description(args),
-        "policy_config": _policy_spec(args).describe(),
+        "policy": _policy_description(cfgs.policy),
+        "policy_config": cfgs.policy.describe(),
         "severity": list(args.severity) if len(args.severity) > 1 else args.severity[0],
-        "coach": args.coach,
-        "coach_config": _coach_spec(args).describe(),
-        "force_limit_n": args.force_limit,
-        "violation_rule": "3 consecutive samples",
-        "violation_rate": args.violation_rate,
-        "replan_steps": args.replan_steps,
+        "coach": cfgs.coach.kind,
+        "coach_config": cfgs.coach.describe(),
+        "force_limit_n": protocol.force_limit_n,
+        "violation_rule": f"{protocol.consecutive_violations} consecutive samples",
+        "violation_rate": protocol.violation_rate,
+        "replan_steps": protocol.replan_steps,
         # every adaptor knob with its unit in its name (per-task values such as the contact stiffness
         # and reference mass are None here: the task's TaskSpec fills them in)
         "adaptor_config": adaptor,
         # the threshold alpha starts at (adaptor_config's None: min(20 N, 2/3 of the force limit))
         "alpha_soft_threshold_n": adaptor.soft_threshold_n,
-        "impedance_range_n_per_m": getattr(args, "impedance_range", None),  # None: each task's
+        "impedance_range_n_per_m": protocol.impedance_range_n_per_m,  # None: each task's
+        # every knob's effective value (defaults, --config file, flags), as `--config` reads it back
+        "config": config_meta(cfgs),
+        "config_file": getattr(args, "config", None),
         "python": platform.python_version(),
         "created_unix_s": time.time(),
     }
@@ -317,29 +318,14 @@ def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
     return meta
 
 
-def _policy_spec(args: argparse.Namespace):
-    """The ``--policy*`` flags as a PolicySpec (plain values; the policy is built per episode)."""
-    from compliantvla.policies.factory import PolicySpec
-
-    return PolicySpec.parse(
-        args.policy,
-        host=args.policy_host,
-        port=args.policy_port,
-        api_key_env=args.policy_api_key_env,
-        replay_path=args.policy_replay,
-        connect_tries=args.policy_connect_tries,
-    )
-
-
-def _policy_description(args: argparse.Namespace) -> str:
-    spec = _policy_spec(args)
+def _policy_description(spec: PolicySpec) -> str:
     if spec.kind == "scripted":
         return "scripted stand-in (privileged sim state, VLA action format)"
     if spec.kind == "replay":
         return f"replay of recorded chunks ({spec.replay_path})"
     if spec.kind == "module":
         return f"your policy {spec.factory} (in process)"
-    return f"{args.policy} policy server at {spec.host}:{spec.resolved_port} (metadata per episode)"
+    return f"{spec.kind} policy server at {spec.host}:{spec.resolved_port} (metadata per episode)"
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -351,24 +337,27 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from compliantvla.formats import check_choice
 
     tasks = _tasks(args.tasks)
+    if not tasks:
+        raise UserError(f"--tasks names no task; expected some of {', '.join(TASK_IDS)}")
     validate_tasks(tasks)  # a ValueError: one line, exit 2
     stages = _tasks(args.stages)
     if not stages:
         raise UserError(f"--stages names no stage; expected some of {', '.join(STAGES)}")
     for stage in stages:
         check_choice("--stages entry", stage, STAGES)
+    cfgs = _configs(args)
     cfg = EvalConfig(
         tasks=tasks,
         episodes=args.episodes,
         seed=args.seed,
         stages=stages,
         severity=args.severity[0],
-        coach=_coach_spec(args),
+        coach=cfgs.coach,
         workers=args.workers,
-        protocol=_protocol(args),
-        policy=_policy_spec(args),
+        protocol=cfgs.protocol,
+        policy=cfgs.policy,
     )
-    if Stage.ADAPTOR in stages and args.coach in ("openai", "replay"):
+    if Stage.ADAPTOR in stages and cfgs.coach.kind in ("openai", "replay"):
         from compliantvla.evaluation.runner import make_coach
 
         make_coach(cfg.coach, tasks[0], cfg.seeds[0])  # fail now on a missing key or recording
@@ -417,7 +406,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                         task,
                         traces,
                         plot_dir / f"{task}_force_stiffness{suffix}.png",
-                        force_limit_n=args.force_limit,
+                        force_limit_n=cfgs.protocol.force_limit_n,
                     )
         plots.plot_outcomes(summary, plot_dir / "outcomes.png")
         if len(severities) > 1:
@@ -461,8 +450,9 @@ def _explain_failures(args: argparse.Namespace, records: list[dict]) -> int:
                 failures[kind] = failures.get(kind, 0) + n
         why = ", ".join(f"{k} {n}" for k, n in sorted(failures.items())) or "none counted"
         where = ""
-        if args.coach == "openai":
-            where = f" (--coach-base-url {args.coach_base_url or 'https://api.openai.com/v1'})"
+        coach = _configs(args).coach
+        if coach.kind == "openai":
+            where = f" (--coach-base-url {coach.base_url or 'https://api.openai.com/v1'})"
         print(
             f"compliantvla {args.cmd}: the coach never answered: {requests} requests, 0 replies "
             f"(failures: {why}); the offline fallback gave all advice{where}",
@@ -480,15 +470,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     from compliantvla.evaluation.runner import make_coach, make_env, validate_tasks
     from compliantvla.policies.factory import make_policy
 
-    validate_tasks((args.task,))
-    protocol = _protocol(args)
+    tasks = _tasks(args.task)
+    validate_tasks(tasks)
+    if len(tasks) != 1:
+        listed = ",".join(tasks) or repr(args.task)
+        raise UserError(f"run takes one task, got {listed} (eval takes a list: eval --tasks {listed})")
+    args.task = tasks[0]
+    cfgs = _configs(args)
+    protocol = cfgs.protocol
     out = _out_dir(args.out)
-    spec = _coach_spec(args)
-    coach = make_coach(spec, args.task, args.seed) if args.stage == Stage.ADAPTOR else None
-    render = args.frames_every > 0 or (coach is not None and coach.needs_images)
-    env = make_env(args.task, render=render or _policy_spec(args).needs_images)
+    coach = make_coach(cfgs.coach, args.task, args.seed) if args.stage == Stage.ADAPTOR else None
+    render = protocol.frame_every_steps > 0 or (coach is not None and coach.needs_images)
+    env = make_env(args.task, render=render or cfgs.policy.needs_images)
     try:
-        policy = make_policy(_policy_spec(args), args.task, args.severity[0], env)
+        policy = make_policy(cfgs.policy, args.task, args.severity[0], env)
         record, trace, frames = run_episode(env, policy, args.stage, args.seed, coach, protocol)
     finally:
         env.close()
@@ -511,11 +506,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             trace,
             out / "force_stiffness.png",
             f"{args.task} {args.stage} seed {args.seed}: {record['outcome']}",
-            force_limit_n=args.force_limit,
+            force_limit_n=protocol.force_limit_n,
         )
     print(
         f"{args.task} {args.stage} seed {args.seed}: {record['outcome']} {record['reason']} "
-        f"steps {record['steps']}; {_verdicts(record, args.force_limit)} -> {out}"
+        f"steps {record['steps']}; {_verdicts(record, protocol.force_limit_n)} -> {out}"
     )
     return _explain_failures(args, [record])
 
@@ -737,27 +732,45 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
     p = sub.add_parser(
-        "eval", help="two-stage evaluation: baseline controller vs. adaptor, paired seeds", parents=[common]
+        "eval",
+        help="two-stage evaluation: baseline controller vs. adaptor, paired seeds",
+        parents=[common],
+        formatter_class=_HelpFormatter,
+        description=_KNOBS_HELP,
+        usage=_KNOBS_USAGE,
     )
-    p.add_argument("--tasks", default="R1,R2", help=f"comma-separated task ids ({', '.join(TASK_IDS)})")
+    p.add_argument(
+        "--tasks", "--task", dest="tasks", default="R1,R2", help=f"comma-separated task ids: {_TASK_LIST}"
+    )
     p.add_argument("--episodes", type=_positive_int, default=10, help="seeds per task and stage (>= 1)")
     p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seed .. seed+N-1")
-    p.add_argument("--stages", default="baseline,adaptor")
-    p.add_argument("--out", default="runs/eval")
+    p.add_argument("--stages", default="baseline,adaptor", help=f"comma-separated: {', '.join(STAGES)}")
+    p.add_argument("--out", default="runs/eval", help="output folder (results.json, traces, plots)")
     p.add_argument(
         "--workers", type=_positive_int, default=min(2, os.cpu_count() or 1), help="worker processes"
     )
     p.add_argument("--no-plots", action="store_true")
     _add_protocol_args(p)
-    p.set_defaults(func=cmd_eval)
+    p.set_defaults(func=cmd_eval, subparser=p)
 
     p = sub.add_parser(
-        "run", help="one episode with its time series, plot and camera frames", parents=[common]
+        "run",
+        help="one episode with its time series, plot and camera frames",
+        parents=[common],
+        formatter_class=_HelpFormatter,
+        description=_KNOBS_HELP,
+        usage=_KNOBS_USAGE,
     )
-    p.add_argument("--task", required=True, help=f"task id ({', '.join(TASK_IDS)})")
-    p.add_argument("--stage", default=Stage.ADAPTOR.value, choices=list(STAGES))
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="runs/episode")
+    p.add_argument(
+        "--task",
+        "--tasks",
+        dest="task",
+        required=True,
+        help=f"one task id: {_TASK_LIST} (a list is an error: eval runs several)",
+    )
+    p.add_argument("--stage", default=Stage.ADAPTOR.value, choices=list(STAGES), help="the stage to run")
+    p.add_argument("--seed", type=int, default=0, help="the episode's seed")
+    p.add_argument("--out", default="runs/episode", help="output folder (episode.json, trace.npz, frames)")
     p.add_argument(
         "--frames-every",
         type=_nonnegative_int,
@@ -765,27 +778,56 @@ def build_parser() -> argparse.ArgumentParser:
         help="save camera frames every k env steps (0: none)",
     )
     _add_protocol_args(p)
-    p.set_defaults(func=cmd_run)
+    p.set_defaults(func=cmd_run, subparser=p)
 
     p = sub.add_parser("serve", help="serve a policy over the openpi websocket protocol", parents=[common])
+    # --policy-host/-port/-api-key-env: the names eval and run give the client side of the same server
     p.add_argument("--policy", required=True, help="replay:PATH or MODULE:FACTORY")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--api-key-env", default=None, help="environment variable holding the API key to require")
+    p.add_argument("--host", "--policy-host", dest="host", default="127.0.0.1")
+    p.add_argument("--port", "--policy-port", dest="port", type=int, default=8000)
+    p.add_argument(
+        "--api-key-env",
+        "--policy-api-key-env",
+        dest="api_key_env",
+        default=None,
+        help="environment variable holding the API key to require",
+    )
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("coach", help="ask a coach once about one observation", parents=[common])
-    p.add_argument("--backend", default="offline", choices=["offline", "rules", "scenario", "openai"])
-    p.add_argument("--base-url", default=None, help="openai: server URL (default api.openai.com)")
-    p.add_argument("--model", default="gpt-4o-mini")
+    # each flag also under the name eval and run give it (--coach, --coach-base-url, ...)
+    p.add_argument(
+        "--backend",
+        "--coach",
+        dest="backend",
+        default="offline",
+        choices=["offline", "rules", "scenario", "openai"],
+    )
+    p.add_argument(
+        "--base-url",
+        "--coach-base-url",
+        dest="base_url",
+        default=None,
+        help="openai: server URL (default api.openai.com)",
+    )
+    p.add_argument("--model", "--coach-model", dest="model", default="gpt-4o-mini")
     p.add_argument(
         "--api-key-env",
+        "--coach-api-key-env",
+        dest="api_key_env",
         default=None,
         metavar="VAR",
         help="openai: variable holding the key, sent to --base-url (default: OPENAI_API_KEY, "
         "sent to api.openai.com only)",
     )
-    p.add_argument("--mode", default="two_step", choices=["two_step", "combined"], help="openai: prompts")
+    p.add_argument(
+        "--mode",
+        "--coach-mode",
+        dest="mode",
+        default="two_step",
+        choices=["two_step", "combined"],
+        help="openai: prompts",
+    )
     p.add_argument("--instruction", required=True)
     p.add_argument(
         "--frames",
@@ -799,7 +841,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wrist", default=None, help="wrist camera image file (PNG/JPEG; overrides --frames)")
     p.add_argument("--overview", default=None, help="overview camera image file (overrides --frames)")
     p.add_argument(
-        "--timeout", type=float, default=None, help="openai: seconds for the whole request (default 10)"
+        "--timeout",
+        "--coach-timeout",
+        dest="timeout",
+        type=float,
+        default=None,
+        help="openai: seconds for the whole request (default 10)",
     )
     p.add_argument("--force", required=True, help="FX,FY,FZ[,TX,TY,TZ] in N (and Nm)")
     p.add_argument("--velocity", default=None, help="VX,VY,VZ in m/s")
@@ -822,8 +869,24 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """``argv`` parsed; for eval and run also ``given``: the dests given on the command line (so a
+    flag given at its default still overrides ``--config``)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    subparser = getattr(args, "subparser", None)
+    if subparser is not None:
+        args.given = explicit_dests(subparser, argv[argv.index(args.cmd) + 1 :])
+    return args
+
+
+def configs_from_argv(argv: list[str]) -> Configs:
+    """The configs an ``eval``/``run`` command line would run with, without running anything."""
+    return _configs(parse_args(argv))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

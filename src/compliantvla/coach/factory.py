@@ -34,6 +34,18 @@ COACH_KINDS: tuple[str, ...] = ("offline", "rules", "scenario", "openai", "repla
 # outcomes and peak forces as v1 (README, "The offline coach: v1 and v2"), and it adapts to other
 # instructions through its scenario library.
 DEFAULT_OFFLINE = "scenario"
+# CoachSpec fields handed to VLMCoachConfig as they are (same names, same defaults)
+VLM_PASSTHROUGH: tuple[str, ...] = (
+    "image_max_side_px",
+    "jpeg_quality",
+    "detail",
+    "temperature",
+    "max_output_tokens",
+    "use_json_schema",
+    "phase_prompt",
+    "impedance_prompt",
+    "combined_prompt",
+)
 
 
 @dataclass(frozen=True)
@@ -49,6 +61,16 @@ class CoachSpec:
     mode: str = "two_step"  # openai: "two_step" (the paper) or "combined" (formats.COACH_MODES)
     timeout_s: float | None = None  # openai: budget of one advise() call; None: VLMCoachConfig's
     replay_path: str | None = None  # replay: the recording
+    # openai: the rest of VLMCoachConfig's knobs, with its defaults (a test keeps them equal)
+    image_max_side_px: int | None = 224  # images shrunk to this longest side [px]; None: as is
+    jpeg_quality: int = 85  # 1..95
+    detail: str = "low"  # OpenAI image detail: "low" (85 tokens per image), "high" or "auto"
+    temperature: float | None = 0.0  # None: not sent (reasoning models accept only the default)
+    max_output_tokens: int | None = 400  # sent as max_tokens; None: not sent
+    use_json_schema: bool = True  # response_format json_schema, dropped if the server refuses it
+    phase_prompt: str = "phase_v1"  # packaged template name or a .txt path
+    impedance_prompt: str = "impedance_v1"
+    combined_prompt: str = "combined_v1"
 
     def __post_init__(self) -> None:
         if self.kind not in COACH_KINDS:
@@ -77,6 +99,7 @@ class CoachSpec:
                 api_key_env=route_api_key(base_url, self.api_key_env).env,  # the one really read
                 mode=self.mode,
                 timeout_s=self.timeout_s,
+                **{name: getattr(self, name) for name in VLM_PASSTHROUGH},
             )
         if self.kind == "replay":
             out["replay_path"] = self.replay_path
@@ -106,6 +129,7 @@ def build_coach(spec: CoachSpec | str, task: str | None = None, seed: int | None
             options["model"] = spec.model
         if spec.timeout_s is not None:
             options["timeout_s"] = spec.timeout_s
+        options.update({name: getattr(spec, name) for name in VLM_PASSTHROUGH})
         return VLMCoach(VLMCoachConfig(**options))
     if kind == "replay":
         from compliantvla.coach.replay import ReplayCoach
