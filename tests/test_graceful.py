@@ -73,7 +73,16 @@ def serve_dying_policy(tmp_path: Path, chunks: int) -> tuple[subprocess.Popen, i
     (tmp_path / "dying_policy.py").write_text(DYING_POLICY.replace("{chunks}", str(chunks)))
     port = free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "compliantvla.cli", "serve", "--policy", "dying_policy:make", "--port", str(port)],
+        [
+            sys.executable,
+            "-m",
+            "compliantvla.cli",
+            "serve",
+            "--policy",
+            "dying_policy:make",
+            "--port",
+            str(port),
+        ],
         env=_pythonpath(tmp_path),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -250,7 +259,7 @@ def test_offline_coach_drives_its_episode(env) -> None:
     from compliantvla.coach.factory import build_coach
 
     coach = build_coach("offline", "R2", 0)
-    record, trace, _ = run_episode(env, zero_policy(), "adaptor", 0, coach, CFG)
+    record, _trace, _ = run_episode(env, zero_policy(), "adaptor", 0, coach, CFG)
     stats = record["coach_stats"]
     by_source = stats["steps_by_source"]
     assert sum(by_source.values()) == record["steps"] == 60

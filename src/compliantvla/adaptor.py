@@ -33,6 +33,7 @@ first-touch speed where a touch is expected. Both opt-in (measured, docs/RESULTS
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -42,7 +43,7 @@ from compliantvla import impedance as imp
 from compliantvla.coach.base import Advice, Coach, CoachInput, Phase
 from compliantvla.coach.rules import RuleCoach
 from compliantvla.coach.runner import CoachRunner
-from compliantvla.controller import ControllerConfig, Gains, ImpedanceController
+from compliantvla.controller import ROTATION_TOLERANCE, ControllerConfig, Gains, ImpedanceController
 from compliantvla.formats import (
     ALPHA_MODES,
     ORIENTATION_DAMPING_MODES,
@@ -182,7 +183,7 @@ class Adaptor:
         fallback: Coach | None = None,
     ) -> None:
         self.config = cfg = config or AdaptorConfig()
-        self.coach = coach or RuleCoach()
+        self.coach = coach if coach is not None else RuleCoach()  # a coach may be falsy (len 0)
         self.impedance_range = impedance_range or ImpedanceRange(300.0, 1500.0)
         self.runner = CoachRunner(
             self.coach,
@@ -361,7 +362,7 @@ class Adaptor:
         m_eff = self.controller.prepare(state)
         self.m_eff = m_eff
         self.touching = float(self._force_lp @ self._force_lp) > cfg.contact_onset_force_n**2
-        if self.touching:
+        if self.touching and math.isfinite(state.time_s):  # a NaN/inf clock would stick in the hold
             self._last_contact_s = state.time_s
         self.in_contact = state.time_s - self._last_contact_s <= cfg.contact_hold_s
         ref_mass = None if (self.in_contact and not cfg.scale_in_contact) else cfg.reference_mass_kg
@@ -397,7 +398,14 @@ class Adaptor:
                 )
                 np.minimum(g.rot_damping_nms_per_rad, cap, out=g.rot_damping_nms_per_rad)
         twist = None
-        if cfg.motion.enabled:
+        # A NaN/inf position or a rotation with entries beyond 1 (its products overflow to NaN) must
+        # not enter the integrated target: clipping keeps a NaN, so it would stay after the reading
+        # recovers (a finite absurd position is clipped back next tick). The target holds then.
+        if (
+            cfg.motion.enabled
+            and np.isfinite(state.tcp_pos_base_m).all()
+            and np.abs(state.tcp_rot_base).max() <= 1.0 + ROTATION_TOLERANCE  # NaN fails too
+        ):
             tgt = self.target
             tgt.tick(state.tcp_pos_base_m, state.tcp_rot_base, self.in_contact, k_prop)
             self.target_pos_base_m = tgt.pos_m
@@ -416,19 +424,22 @@ class Adaptor:
                 if lim.could_brake(self.touching, self.in_contact, state.time_s)
                 else None
             )
-            brake = lim.tick(
-                state.jac_base[:3] @ state.dq_rad_per_s,
-                self._force_lp,
-                self.touching,
-                self.in_contact,
-                lam,
-                cfg.contact_stiffness_n_per_m or 0.0,
-                state.time_s,
-            )
+            # A NaN/inf reading gives a NaN speed (no brake; the controller refuses the reading):
+            # numpy's warning for it must not become an exception under -W error.
+            with np.errstate(invalid="ignore", over="ignore"):
+                brake = lim.tick(
+                    state.jac_base[:3] @ state.dq_rad_per_s,
+                    self._force_lp,
+                    self.touching,
+                    self.in_contact,
+                    lam,
+                    cfg.contact_stiffness_n_per_m or 0.0,
+                    state.time_s,
+                )
+                target = lim.cap_target(target, state.tcp_pos_base_m, k_prop, self._guarded_target)
             if brake.any():
                 self._brake_wrench[:3] = brake
                 extra = self._brake_wrench
-            target = lim.cap_target(target, state.tcp_pos_base_m, k_prop, self._guarded_target)
         tau = self.controller.compute(state, target, self.target_rot_base, g, twist, extra)
         if cfg.energy_tank:
             v = self.controller.last_twist[:3]

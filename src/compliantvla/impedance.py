@@ -55,7 +55,8 @@ def alpha_force(
     if mode == "axis":
         mag = np.abs(f)
     elif mode == "norm":
-        mag = np.full(3, np.linalg.norm(f))
+        with np.errstate(over="ignore"):  # a 1e300 N reading is |f| = inf (alpha_min), not a warning
+            mag = np.full(3, np.linalg.norm(f))
     else:
         raise ValueError(f"alpha mode must be 'axis' or 'norm', got {mode!r}")
     mag = np.where(np.isfinite(mag), mag, np.inf)

@@ -231,6 +231,9 @@ class CoachRunner:
                 req.advice = self.coach.advise(req.inp)
                 usage = getattr(self.coach, "last_usage", None)
                 req.usage = dict(usage) if isinstance(usage, dict) else None
+            if req.advice is not None and not isinstance(req.advice, Advice):  # a user's coach
+                bad, req.advice = type(req.advice).__name__, None
+                raise TypeError(f"{getattr(self.coach, 'name', 'coach')}.advise returned {bad}, not Advice")
         except BaseException as err:  # any coach failure is data, never a crash of the run
             req.error = err
         finally:

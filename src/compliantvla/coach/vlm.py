@@ -142,6 +142,8 @@ def _gain_triplet(value: Any, what: str) -> tuple[float, float, float]:
             raise ValueError(f"{what} must be a list of 3 numbers, got {value!r}")
         try:
             number = float(item)
+        except OverflowError:  # an int beyond float range (JSON allows 400 digits): not finite
+            raise ValueError(f"{what} must be finite, got {value!r}") from None
         except ValueError:
             raise ValueError(f"{what} must be a list of 3 numbers, got {value!r}") from None
         if not np.isfinite(number):
@@ -275,7 +277,8 @@ def extract_json_object(text: str | None) -> dict[str, Any]:
         for variant in (candidate, _strip_trailing_commas(candidate)):
             try:
                 value = json.loads(variant)
-            except (json.JSONDecodeError, RecursionError):
+            # ValueError, not only JSONDecodeError: an integer past Python's 4300-digit limit
+            except (ValueError, RecursionError):
                 continue
             if isinstance(value, dict):
                 return value

@@ -24,7 +24,7 @@ from compliantvla.controller import FRANKA_TORQUE_LIMIT_NM
 class DrillResult:
     peak_force_n: float  # largest |F_x|, |F_y|, |F_z| at any tick
     saturated_ticks: int  # ticks with any joint torque at its limit
-    nonfinite_events: int  # controller ticks that held the last torque for a non-finite input
+    nonfinite_events: int  # controller ticks with a fault (bad reading; controller.fault_counts)
     travel_m: float  # how far the TCP went from its start (the drill did move)
 
 

@@ -382,7 +382,8 @@ def run_episode(
         # one entry per advice the coach runner delivered (coach.runner.AdviceLogEntry); replayable
         record["advice_log"] = [e.as_dict() for e in adaptor.runner.advice_log]
         record["gain_clamp_events"] = adaptor.clamp_events
-        record["controller_nonfinite_events"] = adaptor.controller.nonfinite_events
+        record["controller_nonfinite_events"] = adaptor.controller.nonfinite_events  # ticks with a fault
+        record["controller_faults"] = {k: n for k, n in adaptor.controller.fault_counts.items() if n}
         record["stiffness_by_phase"] = stiffness_by_phase(trace)
     return record, trace, frames
 

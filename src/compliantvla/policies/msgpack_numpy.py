@@ -17,10 +17,17 @@ layout (object arrays would need pickle).
 
 Decoded arrays are writable copies (openpi returns read-only views over the received bytes); the
 copy costs microseconds for a 224x224x3 image.
+
+Errors: ``unpackb`` raises ``ValueError`` (msgpack's own unpack errors are ValueErrors or are
+re-raised as one) for any input it cannot decode: malformed or truncated msgpack, and tagged maps
+whose ``dtype``/``shape``/``data`` are missing, of the wrong type, negative or inconsistent. No
+other exception type leaves it for hostile bytes (issue 12's fuzzing found KeyError, TypeError and
+OverflowError escaping before).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -59,23 +66,56 @@ def _encode(obj: Any) -> Any:
     raise TypeError(f"cannot serialize object of type {type(obj).__name__} with msgpack")
 
 
-def _decode(obj: dict[Any, Any]) -> Any:
-    """msgpack ``object_hook``: tagged maps -> NumPy arrays and scalars."""
-    if _NDARRAY in obj:
-        dtype = np.dtype(obj[b"dtype"])
-        _check_dtype(dtype, "decode")
-        shape = tuple(int(n) for n in obj[b"shape"])
-        data = obj[b"data"]
-        expected_bytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-        if len(data) != expected_bytes:
-            raise ValueError(
-                f"ndarray payload has {len(data)} bytes, shape {shape} of {dtype} needs {expected_bytes}"
-            )
+def _decode_dtype(obj: dict[Any, Any], what: str) -> np.dtype:
+    name = obj.get(b"dtype")
+    if not isinstance(name, str):
+        raise ValueError(f"{what}: dtype must be a typestring, got {name!r}")
+    try:
+        dtype = np.dtype(name)
+    except Exception as err:  # numpy raises TypeError, ValueError or SyntaxError for bad strings
+        raise ValueError(f"{what}: invalid dtype {name!r}: {err}") from None
+    _check_dtype(dtype, "decode")
+    return dtype
+
+
+def _decode_array(obj: dict[Any, Any]) -> np.ndarray:
+    dtype = _decode_dtype(obj, "ndarray")
+    raw_shape = obj.get(b"shape")
+    if not isinstance(raw_shape, list | tuple) or not all(
+        isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in raw_shape
+    ):
+        raise ValueError(f"ndarray shape must be a list of non-negative ints, got {raw_shape!r}")
+    shape = tuple(raw_shape)
+    data = obj.get(b"data")
+    if not isinstance(data, bytes):
+        raise ValueError(f"ndarray data must be bytes, got {type(data).__name__}")
+    expected_bytes = math.prod(shape) * dtype.itemsize  # Python ints: no int64 wrap-around
+    if len(data) != expected_bytes:
+        raise ValueError(
+            f"ndarray payload has {len(data)} bytes, shape {shape} of {dtype} needs {expected_bytes}"
+        )
+    try:
         return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
-    if _NPGENERIC in obj:
-        dtype = np.dtype(obj[b"dtype"])
-        _check_dtype(dtype, "decode")
+    except (ValueError, TypeError, OverflowError) as err:  # e.g. itemsize 0, dims past intp
+        raise ValueError(f"ndarray of shape {shape} and dtype {dtype} cannot be built: {err}") from None
+
+
+def _decode_scalar(obj: dict[Any, Any]) -> np.generic:
+    dtype = _decode_dtype(obj, "npgeneric")
+    if b"data" not in obj:
+        raise ValueError("npgeneric without data")
+    try:
         return dtype.type(obj[b"data"])
+    except (ValueError, TypeError, OverflowError) as err:  # a value the dtype cannot hold
+        raise ValueError(f"npgeneric data {obj[b'data']!r} is not a {dtype}: {err}") from None
+
+
+def _decode(obj: dict[Any, Any]) -> Any:
+    """msgpack ``object_hook``: tagged maps -> NumPy arrays and scalars (ValueError if malformed)."""
+    if _NDARRAY in obj:
+        return _decode_array(obj)
+    if _NPGENERIC in obj:
+        return _decode_scalar(obj)
     return obj
 
 
@@ -85,5 +125,13 @@ def packb(obj: Any) -> bytes:
 
 
 def unpackb(data: bytes) -> Any:
-    """Deserialize msgpack bytes written by :func:`packb` or by openpi's ``msgpack_numpy``."""
-    return msgpack.unpackb(data, object_hook=_decode, raw=False)
+    """Deserialize msgpack bytes written by :func:`packb` or by openpi's ``msgpack_numpy``.
+
+    Raises ``ValueError`` for anything it cannot decode (module docstring).
+    """
+    try:
+        return msgpack.unpackb(data, object_hook=_decode, raw=False)
+    except ValueError:
+        raise
+    except (msgpack.UnpackException, TypeError, OverflowError) as err:  # e.g. OutOfData, unhashable keys
+        raise ValueError(f"not a valid msgpack frame: {type(err).__name__}: {err}") from None
