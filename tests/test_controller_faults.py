@@ -7,6 +7,7 @@ or one fault response on a synthetic 7-joint arm; tests/test_fuzz.py throws rand
 import numpy as np
 import pytest
 
+from arm_states import plausible_arm_state
 from compliantvla.adaptor import Adaptor, AdaptorConfig
 from compliantvla.coach.base import CoachInput, ImpedanceRange
 from compliantvla.coach.rules import RuleCoach
@@ -25,22 +26,8 @@ GAINS = Gains(np.full(3, 1500.0), np.full(3, 90.0), np.full(3, 150.0), np.full(3
 
 
 def arm_state(seed: int = 0) -> RobotState:
-    """A plausible Panda-like reading: SPD M (eigenvalues 0.02-3 kg m^2), bounded J with unit
-    angular columns, gravity up to 0.3 of the limits, a rotation for the TCP."""
-    rng = np.random.default_rng(seed)
-    s = RobotState.zeros()
-    basis, _ = np.linalg.qr(rng.normal(size=(7, 7)))
-    s.mass_matrix[:] = (basis * rng.uniform(0.02, 3.0, 7)) @ basis.T
-    s.mass_matrix[:] = 0.5 * (s.mass_matrix + s.mass_matrix.T)
-    s.q_rad[:] = rng.uniform(-2.5, 2.5, 7)
-    s.dq_rad_per_s[:] = rng.uniform(-0.5, 0.5, 7)
-    s.jac_base[:3] = rng.uniform(-0.8, 0.8, (3, 7))
-    axes = rng.normal(size=(3, 7))
-    s.jac_base[3:] = axes / np.linalg.norm(axes, axis=0)
-    s.tcp_pos_base_m[:] = rng.uniform(-0.6, 0.6, 3)
-    s.tcp_rot_base[:] = rotvec_to_mat(rng.normal(size=3))
-    s.gravity_nm[:] = rng.uniform(-0.3, 0.3, 7) * LIM
-    return s
+    """A plausible Panda-like reading (``arm_states.plausible_arm_state``) from a seed."""
+    return plausible_arm_state(np.random.default_rng(seed))
 
 
 def tick(ctrl: ImpedanceController, s: RobotState, dp=(0.0, 0.0, 0.0), gains: Gains = GAINS) -> np.ndarray:

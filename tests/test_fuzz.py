@@ -24,6 +24,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from arm_states import plausible_arm_state
 from compliantvla.adaptor import Adaptor, AdaptorConfig
 from compliantvla.coach.base import CoachInput, ImpedanceRange, Phase
 from compliantvla.coach.rules import RuleCoach
@@ -113,19 +114,9 @@ corruption = st.tuples(
 
 
 def arm_state(rng: np.random.Generator) -> RobotState:
-    """A plausible Panda-like reading (see tests/test_controller_faults.py)."""
-    s = RobotState.zeros()
-    basis, _ = np.linalg.qr(rng.normal(size=(7, 7)))
-    s.mass_matrix[:] = (basis * rng.uniform(0.02, 3.0, 7)) @ basis.T
-    s.mass_matrix[:] = 0.5 * (s.mass_matrix + s.mass_matrix.T)
-    s.q_rad[:] = rng.uniform(-2.5, 2.5, 7)
-    s.dq_rad_per_s[:] = rng.uniform(-1.0, 1.0, 7)
-    s.jac_base[:3] = rng.uniform(-0.8, 0.8, (3, 7))
-    axes = rng.normal(size=(3, 7))
-    s.jac_base[3:] = axes / np.linalg.norm(axes, axis=0)
-    s.tcp_pos_base_m[:] = rng.uniform(-0.6, 0.6, 3)
-    s.tcp_rot_base[:] = rotvec_to_mat(rng.normal(size=3))
-    s.gravity_nm[:] = rng.uniform(-0.3, 0.3, 7) * LIM
+    """A plausible Panda-like reading (``arm_states.plausible_arm_state``), moving, with coriolis
+    and a wrench."""
+    s = plausible_arm_state(rng, max_joint_speed_rad_per_s=1.0)
     s.coriolis_nm[:] = rng.uniform(-0.05, 0.05, 7) * LIM
     s.wrench_base_n[:] = rng.normal(0.0, 10.0, 6)
     return s
