@@ -174,17 +174,22 @@ def test_r2_episode_follows_the_servers_advice(
     assert [e["stiffness_n_per_m"] for e in log[:3]] == [K_A] * 3
     assert all(e["stiffness_n_per_m"] == K_B for e in log[3:])
 
-    # the recorded K follows the advice after the gain filter and alpha
+    # the gain filter follows the advice exactly (K_filt, before alpha and the tank), from the K_filt
+    # before the first advice (the reset's fallback advice)
     t = trace["time_s"]
     first = int(np.searchsorted(t, log[0]["received_s"] - 1e-9))
-    k0 = trace["stiffness_n_per_m"][first - 1] / trace["alpha"][first - 1]
-    expected, k_coach = _expected_filtered_k(t, log, k0)
+    k_filt = trace["filtered_stiffness_n_per_m"]
+    expected, k_coach = _expected_filtered_k(t, log, k_filt[first - 1])
+    np.testing.assert_allclose(k_filt[first:], expected[first:], rtol=1e-6)
+    # and the applied K is K_filt times alpha wherever alpha held still over the step: K_final can
+    # only lag it (the tank pays for a rise of alpha), so judged on most steps, not all
     alpha = trace["alpha"]
     free = (alpha > 0.999) & np.vstack([np.ones((1, 3), bool), alpha[:-1] > 0.999])
     sel = free[first:]
     assert sel.mean() > 0.8  # mostly in free space in these 3.5 s
     ratio = trace["stiffness_n_per_m"][first:] / alpha[first:]
-    np.testing.assert_allclose(ratio[sel], expected[first:][sel], rtol=0.02)
+    assert np.all(trace["stiffness_n_per_m"] <= k_filt * alpha + 1e-6)
+    assert np.mean(np.isclose(ratio[sel], k_filt[first:][sel], rtol=0.02)) > 0.9
     # and it reaches each advice: within 5 % of K_B one period plus three filter constants later
     switch_s = log[3]["received_s"]
     late = t >= switch_s + PERIOD_S + 0.6
