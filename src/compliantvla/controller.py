@@ -280,7 +280,9 @@ class ImpedanceController:
         return d.min() >= self.config.min_effective_inertia and d.max() <= self.config.max_effective_inertia
 
     def _solve(self, mass: np.ndarray, jac: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """(M^-1 J^T, Lambda), or None where M and J give no usable Lambda."""
+        """(M^-1 J^T, Lambda), or None where M and J give no usable Lambda: the conditioning check
+        (diag(Lambda) in bounds, NaN fails it) and M's trace, which bounds its diagonal (a huge M,
+        1e300 I, would pass the Lambda check at the regularisation's cap)."""
         try:
             minv_jt = np.linalg.solve(mass, jac.T)
             lam = np.linalg.inv(jac @ minv_jt + self._reg6)
@@ -317,27 +319,17 @@ class ImpedanceController:
         mass = state.mass_matrix
         # A garbage M or J overflows in the products below: numpy's warning (an exception under
         # -W error) must not leave prepare; the checks that follow judge the result.
-        cfg = self.config
         with np.errstate(all="ignore"):
-            try:  # the normal path, inline (the 1 kHz budget): the same operations as before issue 12
-                minv_jt = np.linalg.solve(mass, jac.T)
-                lam = np.linalg.inv(jac @ minv_jt + self._reg6)
-                m_eff = lam.diagonal()  # what np.diag(lam) returned
-                # the conditioning check (NaN fails it); M's trace bounds its diagonal: a huge M
-                # (1e300 I) would pass the Lambda check at the regularisation's cap
-                ok = (
-                    m_eff.min() >= cfg.min_effective_inertia
-                    and m_eff.max() <= cfg.max_effective_inertia
-                    and mass.trace() <= self._max_mass_trace
-                )
-            except np.linalg.LinAlgError:
-                ok = False
-            if not ok:
+            got = self._solve(mass, jac)
+            ok = got is not None
+            if ok:
+                minv_jt, lam = got
+            else:
                 lam = self._prepare_fallback(mass, jac)
                 if lam is None:
                     self._dynamics_ok = False
                     return self._m_eff
-                m_eff = lam.diagonal()
+        m_eff = lam.diagonal()  # what np.diag(lam) returned
         if ok:
             self._minv_jt = minv_jt
             np.copyto(self._mass_good, mass)

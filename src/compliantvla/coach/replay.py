@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from compliantvla.coach.base import Advice, CoachInput
+from compliantvla.files import json_error_place
 
 TIME_TOLERANCE_S = 1e-6
 
@@ -61,8 +62,7 @@ def load_advice_log(
         doc = json.loads(Path(path).read_text(encoding="utf-8"))
     except json.JSONDecodeError as err:  # name the file and where its JSON breaks
         raise ReplayError(
-            f"cannot read the advice recording {path}: invalid JSON at line {err.lineno} column "
-            f"{err.colno}: {err.msg}"
+            f"cannot read the advice recording {path}: invalid JSON at {json_error_place(err)}"
         ) from None
     except (OSError, UnicodeDecodeError) as err:
         raise ReplayError(f"cannot read the advice recording {path}: {err}") from err

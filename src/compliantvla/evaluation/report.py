@@ -29,8 +29,6 @@ import json
 import math
 import os
 import tempfile
-import zipfile
-import zlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -41,6 +39,7 @@ from rich.console import Console
 from rich.table import Table
 
 from compliantvla.evaluation.metrics import paired_differences, summarize
+from compliantvla.files import read_json, read_npz  # noqa: F401  (re-exported: plots, cli)
 from compliantvla.formats import Outcome, Stage
 
 RESULTS_JSON = "results.json"
@@ -271,45 +270,6 @@ def write_results(
 
     _atomic_write(out / RESULTS_CSV, write_csv, newline="")
     return doc
-
-
-def read_json(path: str | os.PathLike[str], what: str = "JSON file") -> Any:
-    """Parse a JSON file; a bad one is a ``ValueError`` naming the file and the line and column.
-
-    (A missing or unreadable one stays an ``OSError`` with the file name, which the CLI prints as
-    one line too.)
-    """
-    p = Path(path)
-    try:
-        return json.loads(p.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ValueError(
-            f"{what} {p}: invalid JSON at line {err.lineno} column {err.colno}: {err.msg}"
-        ) from None
-    except UnicodeDecodeError as err:
-        raise ValueError(f"{what} {p}: not UTF-8 text (byte {err.start}: {err.reason})") from None
-
-
-def read_npz(path: str | os.PathLike[str], what: str = "file") -> dict[str, np.ndarray]:
-    """Every array of an ``.npz`` (``allow_pickle=False``), read now; a truncated or corrupt file is
-    a ``ValueError`` naming the file and the problem, not ``zipfile.BadZipFile``'s traceback."""
-    p = Path(path)
-    with open(p, "rb") as f:  # numpy reads a non-zip file as .npy or pickle: say what it is not
-        head = f.read(4)
-    if not head.startswith(b"PK"):
-        raise ValueError(
-            f"{what} {p}: not an .npz (no zip header: empty, cut at the start or another format)"
-        )
-    try:
-        # the members are read inside the try: data cut mid-member fails only on read
-        with np.load(p, allow_pickle=False) as data:
-            return {key: data[key] for key in data.files}
-    except (zipfile.BadZipFile, zlib.error, EOFError) as err:
-        raise ValueError(
-            f"{what} {p}: not a readable .npz ({type(err).__name__}: {err}; truncated or corrupt?)"
-        ) from None
-    except ValueError as err:  # a member numpy would have to unpickle (object arrays), a bad header
-        raise ValueError(f"{what} {p}: not a readable .npz ({err})") from None
 
 
 def load_results(path: str | os.PathLike[str]) -> dict:

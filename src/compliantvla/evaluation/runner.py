@@ -130,8 +130,10 @@ def _exit_with_parent(parent_pid: int) -> None:
 
 
 def load_trace(path: str | os.PathLike) -> dict:
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    """A trace ``.npz`` (``plots.load_trace``: a truncated file is a one-line ``ValueError``)."""
+    from compliantvla.evaluation.plots import load_trace as read_trace
+
+    return read_trace(path)
 
 
 def run_eval(

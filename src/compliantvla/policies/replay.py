@@ -28,14 +28,13 @@ from __future__ import annotations
 
 import copy
 import json
-import zipfile
-import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
+from compliantvla.files import json_error_place, read_json, read_npz
 from compliantvla.formats import ActionChunk, PolicyError, validate_actions
 
 REPLAY_FORMAT = "compliantvla-replay"
@@ -54,45 +53,24 @@ def _validated(chunks: Sequence[Any], source: str) -> list[np.ndarray]:
     return out
 
 
-def _json_error(path: Path, err: json.JSONDecodeError, what: str = "") -> ValueError:
-    """One line naming the file and where its JSON breaks (the CLI prints it as the error)."""
-    where = f"line {err.lineno} column {err.colno}"
-    return ValueError(f"replay file {path}: {what}invalid JSON at {where}: {err.msg}")
-
-
 def _read_npz(path: Path) -> tuple[list[Any], dict[str, Any]]:
-    meta_text: str | None = None
-    # the members are read inside the try: a file whose directory survived but whose data did not
-    # (cut mid-member, flipped bytes) fails only on read (zlib.error, EOFError, BadZipFile: CRC)
-    with open(path, "rb") as f:  # numpy reads a non-zip file as .npy or pickle: say what it is not
-        head = f.read(4)
-    if not head.startswith(b"PK"):
-        raise ValueError(
-            f"replay file {path}: not an .npz (no zip header: empty, cut at the start or another format)"
-        )
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if "meta_json" in data.files:
-                meta_text = str(data["meta_json"])
-            if "chunks" in data.files:
-                raw: list[Any] = list(data["chunks"])
-            else:
-                names = sorted(
-                    (name for name in data.files if name.startswith("chunk_")), key=lambda n: int(n[6:])
-                )
-                raw = [data[name] for name in names]
-    except (zipfile.BadZipFile, zlib.error, EOFError, KeyError) as err:
-        raise ValueError(
-            f"replay file {path}: not a readable .npz ({type(err).__name__}: {err}; truncated or corrupt?)"
-        ) from None
-    except ValueError as err:  # a member numpy would have to unpickle, a bad header or member name
-        raise ValueError(f"replay file {path}: not a readable .npz ({err})") from None
-    meta: dict[str, Any] = {}
-    if meta_text is not None:
+    data = read_npz(path, "replay file")
+    if "chunks" in data:
+        raw: list[Any] = list(data["chunks"])
+    else:
         try:
-            meta = json.loads(meta_text)
+            names = sorted((name for name in data if name.startswith("chunk_")), key=lambda n: int(n[6:]))
+        except ValueError as err:  # a member named chunk_<not a number>
+            raise ValueError(f"replay file {path}: not a readable .npz ({err})") from None
+        raw = [data[name] for name in names]
+    meta: dict[str, Any] = {}
+    if "meta_json" in data:
+        try:
+            meta = json.loads(str(data["meta_json"]))
         except json.JSONDecodeError as err:
-            raise _json_error(path, err, "meta_json: ") from None
+            raise ValueError(
+                f"replay file {path}: meta_json: invalid JSON at {json_error_place(err)}"
+            ) from None
     return raw, meta
 
 
@@ -109,12 +87,7 @@ def load_replay(path: str | Path) -> tuple[list[np.ndarray], dict[str, Any]]:
     if path.suffix == ".npz":
         raw, meta = _read_npz(path)
     elif path.suffix == ".json":
-        try:
-            doc = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as err:
-            raise _json_error(path, err) from None
-        except UnicodeDecodeError as err:
-            raise ValueError(f"replay file {path}: not UTF-8 text (byte {err.start}: {err.reason})") from None
+        doc = read_json(path, "replay file")
         if isinstance(doc, dict):
             if doc.get("format", REPLAY_FORMAT) != REPLAY_FORMAT or not isinstance(doc.get("chunks"), list):
                 raise ValueError(f"{path}: not a {REPLAY_FORMAT} file (needs a 'chunks' list)")
