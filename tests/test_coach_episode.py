@@ -175,11 +175,13 @@ def test_r2_episode_follows_the_servers_advice(
     assert all(e["stiffness_n_per_m"] == K_B for e in log[3:])
 
     # the gain filter follows the advice exactly (K_filt, before alpha and the tank), from the K_filt
-    # before the first advice (the reset's fallback advice)
+    # before the first advice (the reset's fallback advice). An advice received during step i takes
+    # effect at the start of step i + 1, so step `first` (the step it arrived in, possibly step 0
+    # on a loaded machine) still ends on the pre-advice K.
     t = trace["time_s"]
     first = int(np.searchsorted(t, log[0]["received_s"] - 1e-9))
     k_filt = trace["filtered_stiffness_n_per_m"]
-    expected, k_coach = _expected_filtered_k(t, log, k_filt[first - 1])
+    expected, k_coach = _expected_filtered_k(t, log, k_filt[first])
     np.testing.assert_allclose(k_filt[first:], expected[first:], rtol=1e-6)
     # and the applied K is K_filt times alpha wherever alpha held still over the step: K_final can
     # only lag it (the tank pays for a rise of alpha), so judged on most steps, not all
