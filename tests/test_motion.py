@@ -258,6 +258,46 @@ def test_bandwidth_scale_applies_out_of_contact_only(env):
     np.testing.assert_allclose(ad.k_final, ad._k_filter.value * ad.alpha)
 
 
+def test_rotation_gains_follow_the_wrists_inertia(env):
+    """With a reference mass, K_o = 0.15 K * I_o / I_ref (I_ref = 0.15 m_ref, I_o = diag(Lambda)[3:],
+    1x-20x) out of contact and 0.15 K in contact; D_o = 2 * 0.707 sqrt(K_o I_o) in both. The
+    "translation" mode keeps the first landed rule (the translational scale, unit inertia)."""
+    env.reset(0)
+    s = env.robot_state()
+
+    def make_input():
+        return CoachInput(0.0, "x", np.zeros(6), np.zeros(3), False, np.zeros(3), ImpedanceRange(300, 1500))
+
+    m_ref = 0.05  # R2's wrist (I_o ~0.01-0.06 kg m^2) is then "heavy" against I_ref = 7.5e-3
+    cfg = AdaptorConfig(reference_mass_kg=m_ref, energy_tank=False).for_task(env.task)
+    ad = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), cfg)
+    ad.reset(s, make_input)
+    ad.set_action(s, np.zeros(7))
+    ad.tick(s)
+    lam = np.diag(ad.controller.last_lambda)
+    k_unscaled = ad._k_filter.value * ad.alpha
+    rot_scale = np.clip(lam[3:] / (0.15 * m_ref), 1.0, 20.0)
+    assert rot_scale.max() > 1.0
+    k_o = ad.gains.rot_stiffness_nm_per_rad
+    np.testing.assert_allclose(k_o, np.clip(0.15 * k_unscaled * rot_scale, 1.0, 300.0 * rot_scale))
+    np.testing.assert_allclose(ad.gains.rot_damping_nms_per_rad, 2 * 0.707 * np.sqrt(k_o * lam[3:]), rtol=1e-3)
+    s.wrench_base_n[:3] = [0.0, 0.0, 8.0]
+    for _ in range(30):
+        ad.tick(s)
+    assert ad.in_contact
+    k_o = ad.gains.rot_stiffness_nm_per_rad
+    np.testing.assert_allclose(k_o, np.clip(0.15 * ad.k_final, 1.0, 300.0))
+    np.testing.assert_allclose(ad.gains.rot_damping_nms_per_rad, 2 * 0.707 * np.sqrt(k_o * lam[3:]), rtol=0.05)
+
+    old = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), replace(cfg, rotation_scale="translation"))
+    s.wrench_base_n[:3] = 0.0
+    old.reset(s, make_input)
+    old.set_action(s, np.zeros(7))
+    old.tick(s)
+    np.testing.assert_allclose(old.gains.rot_stiffness_nm_per_rad, np.clip(0.15 * old.k_final, 1.0, 300.0 * 5.0))
+    np.testing.assert_allclose(old.gains.rot_damping_nms_per_rad, 2 * 0.707 * np.sqrt(old.gains.rot_stiffness_nm_per_rad))
+
+
 def test_eval_takes_the_papers_range_and_records_it(tmp_path):
     """`--impedance-range 800,1000 --motion-target` reaches the coach and the results' meta."""
     import json

@@ -47,6 +47,7 @@ from compliantvla.controller import ROTATION_TOLERANCE, ControllerConfig, Gains,
 from compliantvla.formats import (
     ALPHA_MODES,
     ORIENTATION_DAMPING_MODES,
+    ROTATION_SCALE_MODES,
     ImpedanceRange,
     RobotState,
     check_choice,
@@ -106,6 +107,13 @@ class AdaptorConfig:
     # stays in the coach's N/m (contact = the low-passed |F| above the motion config's onset, held
     # for its contact_hold_s).
     scale_in_contact: bool = False
+    # With a reference mass, the orientation gains (formats.ROTATION_SCALE_MODES): "inertia" scales
+    # K_o by I_o / I_ref (I_o = diag(Lambda)[3:], I_ref = orientation_ratio * reference_mass_kg:
+    # the same bandwidth as the translation, e.g. OSC's sqrt(150) rad/s on LIBERO at 1500 N/m) and
+    # damps it on I_o (LIBERO's wrist carries 1-90 kg m^2 of armature: the unit-inertia D_o leaves
+    # it at zeta ~0.2); "translation": the translational axes' mass scale, unit-inertia damping.
+    rotation_scale: str = "inertia"
+    max_rotation_scale: float = 20.0
     # contact as the adaptor sees it, at the tick: the 20 ms low-passed |F| above the onset
     # ("touching"), held for contact_hold_s ("in contact"; the force budget and the bandwidth
     # scale use it, the approach limiter brakes a hand that left the surface within it)
@@ -116,6 +124,9 @@ class AdaptorConfig:
     def __post_init__(self) -> None:
         check_choice("AdaptorConfig.orientation_damping", self.orientation_damping, ORIENTATION_DAMPING_MODES)
         check_choice("AdaptorConfig.alpha_mode", self.alpha_mode, ALPHA_MODES)
+        check_choice("AdaptorConfig.rotation_scale", self.rotation_scale, ROTATION_SCALE_MODES)
+        if self.max_rotation_scale < 1.0:
+            raise ValueError(f"max_rotation_scale must be >= 1, got {self.max_rotation_scale}")
         if self.max_stiffness_scale < 1.0:
             raise ValueError(f"max_stiffness_scale must be >= 1, got {self.max_stiffness_scale}")
         if not self.force_limit_n > 0.0:
@@ -376,14 +387,24 @@ class Adaptor:
         g = self.gains
         g.stiffness_n_per_m = k_prop
         g.damping_ns_per_m = imp.critical_damping(k_prop, mass, cfg.zeta)
-        # the rotational clamp scales with the translational one (bandwidth, not hardware, on a sim
-        # arm whose inertia is scaled)
-        k_o = imp.orientation_stiffness(k_prop, cfg.orientation_ratio)
         rot_max = cfg.limits.rot_stiffness_max_nm_per_rad
-        g.rot_stiffness_nm_per_rad = np.clip(
-            k_o, cfg.limits.rot_stiffness_min_nm_per_rad, rot_max if scale is None else rot_max * scale
-        )
-        if cfg.orientation_damping == "lambda":
+        by_inertia = cfg.rotation_scale == "inertia" and cfg.reference_mass_kg is not None
+        if by_inertia:
+            # K_o from the unscaled K, scaled by the wrist's own inertia (out of contact)
+            k_o = imp.orientation_stiffness(k_prop if scale is None else k_prop / scale, cfg.orientation_ratio)
+            rot_scale = imp.bandwidth_scale(
+                m_eff[3:], None if ref_mass is None else cfg.orientation_ratio * ref_mass, cfg.max_rotation_scale
+            )
+            if rot_scale is not None:
+                k_o = k_o * rot_scale
+                rot_max = rot_max * rot_scale
+        else:
+            # the rotational clamp scales with the translational one (bandwidth, not hardware, on a
+            # sim arm whose inertia is scaled)
+            k_o = imp.orientation_stiffness(k_prop, cfg.orientation_ratio)
+            rot_max = rot_max if scale is None else rot_max * scale
+        g.rot_stiffness_nm_per_rad = np.clip(k_o, cfg.limits.rot_stiffness_min_nm_per_rad, rot_max)
+        if by_inertia or cfg.orientation_damping == "lambda":
             g.rot_damping_nms_per_rad = imp.orientation_damping_from_inertia(
                 g.rot_stiffness_nm_per_rad,
                 m_eff[3:],

@@ -210,6 +210,10 @@ VIOLATION_RATES: tuple[str, ...] = ("env", "physics")
 ALPHA_MODES: tuple[str, ...] = ("axis", "norm")
 # AdaptorConfig.orientation_damping (adaptor.py's docstring says what each means).
 ORIENTATION_DAMPING_MODES: tuple[str, ...] = ("unit", "unit_capped", "lambda")
+# How the orientation gains follow a task's reference mass (AdaptorConfig.rotation_scale):
+# "inertia": K_o by I_o / I_ref, I_ref = orientation_ratio * m_ref, damped on I_o;
+# "translation": by the translational axes' mass scale, unit-inertia damping (as first landed).
+ROTATION_SCALE_MODES: tuple[str, ...] = ("inertia", "translation")
 # TaskSpec.motion_axis_role and the scenario library's primary_axis_role.
 MOTION_AXIS_ROLES: tuple[str, ...] = ("free", "transmit")
 # VLMCoachConfig.mode / CoachSpec.mode: the paper's two prompts or one combined prompt.
