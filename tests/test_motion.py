@@ -280,22 +280,30 @@ def test_rotation_gains_follow_the_wrists_inertia(env):
     assert rot_scale.max() > 1.0
     k_o = ad.gains.rot_stiffness_nm_per_rad
     np.testing.assert_allclose(k_o, np.clip(0.15 * k_unscaled * rot_scale, 1.0, 300.0 * rot_scale))
-    np.testing.assert_allclose(ad.gains.rot_damping_nms_per_rad, 2 * 0.707 * np.sqrt(k_o * lam[3:]), rtol=1e-3)
+    np.testing.assert_allclose(
+        ad.gains.rot_damping_nms_per_rad, 2 * 0.707 * np.sqrt(k_o * lam[3:]), rtol=1e-3
+    )
     s.wrench_base_n[:3] = [0.0, 0.0, 8.0]
     for _ in range(30):
         ad.tick(s)
     assert ad.in_contact
     k_o = ad.gains.rot_stiffness_nm_per_rad
     np.testing.assert_allclose(k_o, np.clip(0.15 * ad.k_final, 1.0, 300.0))
-    np.testing.assert_allclose(ad.gains.rot_damping_nms_per_rad, 2 * 0.707 * np.sqrt(k_o * lam[3:]), rtol=0.05)
+    np.testing.assert_allclose(
+        ad.gains.rot_damping_nms_per_rad, 2 * 0.707 * np.sqrt(k_o * lam[3:]), rtol=0.05
+    )
 
     old = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), replace(cfg, rotation_scale="translation"))
     s.wrench_base_n[:3] = 0.0
     old.reset(s, make_input)
     old.set_action(s, np.zeros(7))
     old.tick(s)
-    np.testing.assert_allclose(old.gains.rot_stiffness_nm_per_rad, np.clip(0.15 * old.k_final, 1.0, 300.0 * 5.0))
-    np.testing.assert_allclose(old.gains.rot_damping_nms_per_rad, 2 * 0.707 * np.sqrt(old.gains.rot_stiffness_nm_per_rad))
+    np.testing.assert_allclose(
+        old.gains.rot_stiffness_nm_per_rad, np.clip(0.15 * old.k_final, 1.0, 300.0 * 5.0)
+    )
+    np.testing.assert_allclose(
+        old.gains.rot_damping_nms_per_rad, 2 * 0.707 * np.sqrt(old.gains.rot_stiffness_nm_per_rad)
+    )
 
 
 def test_eval_takes_the_papers_range_and_records_it(tmp_path):

@@ -391,9 +391,13 @@ class Adaptor:
         by_inertia = cfg.rotation_scale == "inertia" and cfg.reference_mass_kg is not None
         if by_inertia:
             # K_o from the unscaled K, scaled by the wrist's own inertia (out of contact)
-            k_o = imp.orientation_stiffness(k_prop if scale is None else k_prop / scale, cfg.orientation_ratio)
+            k_o = imp.orientation_stiffness(
+                k_prop if scale is None else k_prop / scale, cfg.orientation_ratio
+            )
             rot_scale = imp.bandwidth_scale(
-                m_eff[3:], None if ref_mass is None else cfg.orientation_ratio * ref_mass, cfg.max_rotation_scale
+                m_eff[3:],
+                None if ref_mass is None else cfg.orientation_ratio * ref_mass,
+                cfg.max_rotation_scale,
             )
             if rot_scale is not None:
                 k_o = k_o * rot_scale
