@@ -18,6 +18,8 @@ Gain pipeline per tick (SPEC.md section 2)::
     D_final  = 2 zeta sqrt(K_final M_eff),  M_eff = diag(Lambda)[:3], zeta = 0.7
     K_o      = 0.15 K_final,  D_o = 2 * 0.707 sqrt(K_o)  (SPEC's unit inertia; the inertia-aware
                modes "unit_capped" / "lambda" measured worse on ManiSkill T1, docs/RESULTS.md)
+    with a reference mass m_ref (LIBERO): K_o = 0.15 K * I_o / (0.15 m_ref) out of contact, 0.15 K
+               in contact, D_o = 2 * 0.707 sqrt(K_o I_o), I_o = diag(Lambda)[3:] (rotation_scale)
 
 Gain decreases pass the filter at once (``fast_gain_decrease``; the safe direction), increases go
 through the filter and the tank. With ``reference_mass_kg`` (the task's, e.g. LIBERO), K_final is
