@@ -144,3 +144,36 @@ def test_orientation_error_is_shortest_and_sign_continuous():
     assert np.allclose(e, [0, 0, 3.3 - 2 * np.pi], atol=1e-9)
     q = mat_to_quat(r)
     assert np.allclose(quat_log(q), quat_log(-q))
+
+
+@pytest.mark.parametrize("null_velocity", [True, False])
+def test_nullspace_damping_is_passive_only_on_the_null_velocity(null_velocity):
+    """With every Cartesian gain and the posture stiffness at zero, the law's torque is the
+    null-space damping alone: N^T D N dq never gives power (dq . tau <= 0); N^T D dq (the earlier
+    law) does on some arms (it fed ManiSkill T1's free-space runaway)."""
+    from dataclasses import replace
+
+    from arm_states import plausible_arm_state
+    from compliantvla.controller import ControllerConfig
+
+    rng = np.random.default_rng(3)
+    cfg = replace(
+        ControllerConfig(),
+        nullspace_stiffness_nm_per_rad=0.0,
+        torque_rate_limit_nm_per_tick=1e6,
+        nullspace_damp_null_velocity=null_velocity,
+    )
+    zero = Gains(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+    powers = []
+    for _ in range(300):
+        s = plausible_arm_state(rng)
+        s.gravity_nm[:] = 0.0
+        ctrl = ImpedanceController(cfg)
+        ctrl.reset(s)
+        ctrl.prepare(s)
+        tau = ctrl.compute(s, s.tcp_pos_base_m, s.tcp_rot_base, zero)
+        powers.append(float(s.dq_rad_per_s @ tau))
+    if null_velocity:
+        assert max(powers) <= 1e-9
+    else:
+        assert max(powers) > 1e-3, max(powers)

@@ -130,6 +130,10 @@ class ControllerConfig:
     torque_rate_limit_nm_per_tick: float = 1.0
     nullspace_stiffness_nm_per_rad: float = 10.0
     nullspace_damping_nms_per_rad: float = 2.0 * np.sqrt(10.0)
+    # Damp the null-space velocity (I - Jbar J) dq, not dq: the torque N^T D N dq is symmetric
+    # positive semi-definite (passive). N^T D dq is not; on ManiSkill's light wrist (M_77 = 0.012
+    # kg m^2, no armature) it fed the free-space runaway (T1 clean seeds 0-9: 4 runaways -> 0).
+    nullspace_damp_null_velocity: bool = True
     max_position_error_m: float | None = None  # serl clips to 0.01; off by default (VLA deltas are larger)
     max_orientation_error_rad: float | None = None
     # plausibility bounds of a reading (module docstring); a reading outside them is a fault
@@ -550,9 +554,10 @@ class ImpedanceController:
 
         # Null-space posture: dynamically consistent projector N = I - J^T Jbar^T.
         jbar = self._minv_jt @ self.last_lambda
+        dq_ns = state.dq_rad_per_s - jbar @ twist if cfg.nullspace_damp_null_velocity else state.dq_rad_per_s
         tau_ns_raw = (
             cfg.nullspace_stiffness_nm_per_rad * (self.q_nominal - state.q_rad)
-            - cfg.nullspace_damping_nms_per_rad * state.dq_rad_per_s
+            - cfg.nullspace_damping_nms_per_rad * dq_ns
         )
         tau_ns = tau_ns_raw - jac.T @ (jbar.T @ tau_ns_raw)
 
