@@ -508,6 +508,11 @@ CASES = [
 ]
 
 
+def _progress(line: str) -> bool:
+    """eval's progress line on stderr (evaluation/progress.py), not an error line."""
+    return re.match(r"eval \d+/\d+ \(\d+%\)", line) is not None
+
+
 @pytest.mark.parametrize(("argv", "code", "phrase", "env"), [c[1:] for c in CASES], ids=[c[0] for c in CASES])
 def test_user_error_is_one_line(work: Path, argv: list[str], code: int, phrase: str, env: dict) -> None:
     port = str(_free_port())
@@ -516,7 +521,7 @@ def test_user_error_is_one_line(work: Path, argv: list[str], code: int, phrase: 
     proc = _cli(*args, env=env)
     assert proc.returncode == code, (proc.returncode, proc.stderr[-3000:])
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    lines = [line for line in proc.stderr.splitlines() if line.strip() and not _progress(line)]
     errors = [line for line in lines if line.startswith("compliantvla")]
     assert errors and any(phrase in line for line in errors), proc.stderr
     # only error lines on stderr, nothing wrapped onto a second line: one line, or for episodes in
@@ -535,7 +540,7 @@ def test_episode_errors_name_the_reason(work: Path) -> None:
         *("--out", str(work / "openpi2")),
     )
     assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
-    lines = proc.stderr.splitlines()
+    lines = [line for line in proc.stderr.splitlines() if not _progress(line)]
     assert len(lines) == 2, proc.stderr  # one reason (4 episodes), then the verdict
     assert lines[0].startswith(
         "compliantvla eval: error in R1 baseline seed 0 (and 3 more episodes): policy: "

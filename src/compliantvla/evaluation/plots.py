@@ -26,6 +26,7 @@ are checked for length when present.
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -332,4 +333,124 @@ def plot_robustness(
     axes[1, 0].set_ylabel("force-violation rate")
     axes[0, 0].legend(loc="lower left", fontsize=8)
     fig.suptitle("Robustness to VLA-like errors (bands: Wilson 95%)")
+    return _save(fig, path, dpi)
+
+
+def _short_policy(policy: str) -> str:
+    """A policy name short enough for an axis label: a stand-in's severity, else the name."""
+    found = re.search(r"severity=([0-9.eE+-]+)", policy)
+    return f"sev {found.group(1)}" if found else policy
+
+
+def plot_success_by_task(
+    summary_rows: Sequence[Mapping[str, Any]], path: str | os.PathLike[str], dpi: int = 120
+) -> Path:
+    """The paper-style bar chart: success rate per task (and policy), baseline vs adaptor side by
+    side, Wilson 95% error bars, each bar labelled with its count (``k/n``). Returns the PNG path."""
+    if not summary_rows:
+        raise ValueError("no summary rows to plot")
+    groups: list[tuple[str, str]] = list(dict.fromkeys((r["task"], r["policy"]) for r in summary_rows))
+    # per-task stand-ins are named per task (scripted-R1(severity=1), ...): only a second severity or
+    # policy needs a label line of its own
+    several_policies = len({_short_policy(p) for _, p in groups}) > 1
+    labels = [f"{t}\n{_short_policy(p)}" if several_policies else str(t) for t, p in groups]
+    by_key = {(r["task"], r["policy"], r["stage"]): r for r in summary_rows}
+    fig = Figure(figsize=(max(6.0, 1.3 * len(groups) + 2.0), 4.0), layout="constrained")
+    ax = fig.subplots()
+    x = np.arange(len(groups), dtype=np.float64)
+    width = 0.38
+    for j, stage in enumerate(STAGES):
+        present = [(i, by_key[(t, p, stage)]) for i, (t, p) in enumerate(groups) if (t, p, stage) in by_key]
+        if not present:
+            continue
+        xs = x[[i for i, _ in present]] + (j - 0.5) * width
+        rates = np.array([r["success_rate"] for _, r in present], dtype=np.float64)
+        ci = np.array([r["success_ci95"] for _, r in present], dtype=np.float64).reshape(-1, 2)
+        yerr = np.clip(np.vstack([rates - ci[:, 0], ci[:, 1] - rates]), 0.0, None)
+        ax.bar(xs, 100 * rates, width, yerr=100 * yerr, capsize=3, color=STAGE_COLORS[stage], label=stage)
+        for xi, (_, r) in zip(xs, present, strict=True):
+            ax.text(xi, 2.0, f"{r['successes']}/{r['episodes']}", ha="center", va="bottom", fontsize=7)
+    ax.set_ylabel("success rate [%]")
+    ax.set_ylim(0.0, 115.0)
+    ax.set_yticks(np.linspace(0.0, 100.0, 6))
+    ax.set_xticks(x, labels)
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8, ncol=2)
+    fig.suptitle("Success per task, baseline vs adaptor (error bars: Wilson 95%)")
+    return _save(fig, path, dpi)
+
+
+# the outcome names (formats.OUTCOMES) and a colour each, for the stacked breakdown
+OUTCOME_COLORS: dict[str, str] = {
+    "success": "#4caf50",
+    "force_violation": "#e53935",
+    "timeout": "#ffb300",
+    "task_failure": "#8e24aa",
+    "error": "#616161",
+}
+
+
+def plot_outcome_breakdown(
+    summary_rows: Sequence[Mapping[str, Any]], path: str | os.PathLike[str], dpi: int = 120
+) -> Path:
+    """Stacked bars, one per (task, policy, stage): the fraction of episodes ending in each outcome;
+    a black diamond marks the fraction the 1 kHz verdict would have stopped (where recorded)."""
+    if not summary_rows:
+        raise ValueError("no summary rows to plot")
+    fig = Figure(figsize=(max(6.0, 0.7 * len(summary_rows) + 2.5), 4.2), layout="constrained")
+    ax = fig.subplots()
+    x = np.arange(len(summary_rows), dtype=np.float64)
+    bottom = np.zeros(len(summary_rows))
+    for outcome, color in OUTCOME_COLORS.items():
+        frac = np.array([r.get(f"{outcome}_count", 0) / max(1, r["episodes"]) for r in summary_rows])
+        if frac.any():
+            ax.bar(x, 100 * frac, 0.7, bottom=100 * bottom, color=color, label=outcome)
+        bottom += frac
+    phys = [(i, r["physics_rate_violation_rate"]) for i, r in enumerate(summary_rows)]
+    phys = [(i, v) for i, v in phys if v is not None]
+    if phys:
+        ax.plot([i for i, _ in phys], [100 * v for _, v in phys], "kD", ms=5, label="1 kHz verdict trips")
+    ax.set_xticks(x, [f"{r['task']}\n{r['stage']}" for r in summary_rows], fontsize=8)
+    ax.set_ylabel("episodes [%]")
+    ax.set_ylim(0.0, 125.0)
+    ax.set_yticks(np.linspace(0.0, 100.0, 6))
+    ax.legend(loc="upper left", fontsize=7, ncol=3)
+    fig.suptitle("How the episodes ended")
+    return _save(fig, path, dpi)
+
+
+def plot_stiffness_by_phase(
+    summary_rows: Sequence[Mapping[str, Any]], path: str | os.PathLike[str], dpi: int = 120
+) -> Path:
+    """Mean applied stiffness kx, ky, kz per coach phase, one panel per (task, policy) with adaptor
+    episodes; whiskers span the min..max seen. Raises ValueError when no row has phases."""
+    rows = [r for r in summary_rows if r["stage"] == Stage.ADAPTOR and r.get("stiffness_by_phase")]
+    if not rows:
+        raise ValueError("no adaptor rows with stiffness per phase")
+    ncols = min(4, len(rows))  # wrap: many (task, policy) panels side by side get unreadable
+    nrows = -(-len(rows) // ncols)
+    fig = Figure(figsize=(max(7.0, 4.0 * ncols + 1.0), 3.4 * nrows + 0.4), layout="constrained")
+    grid = np.asarray(fig.subplots(nrows, ncols, squeeze=False))
+    axes = grid.reshape(-1)
+    for ax in axes[len(rows) :]:
+        ax.set_visible(False)
+    for ax, row in zip(axes, rows, strict=False):
+        stats = row["stiffness_by_phase"]
+        phases = [p for p in PHASE_COLORS if p in stats] + sorted(set(stats) - PHASE_COLORS.keys())
+        x = np.arange(len(phases), dtype=np.float64)
+        for a, name in enumerate("xyz"):
+            mean = np.array([stats[p]["mean"][a] for p in phases])
+            lo = np.array([stats[p]["min"][a] for p in phases])
+            hi = np.array([stats[p]["max"][a] for p in phases])
+            yerr = np.clip(np.vstack([mean - lo, hi - mean]), 0.0, None)
+            ax.bar(
+                x + (a - 1) * 0.26, mean, 0.26, yerr=yerr, capsize=2, color=AXIS_COLORS[a], label=f"k{name}"
+            )
+        ax.set_xticks(x, [p.replace("_", " ") for p in phases], fontsize=8)
+        ax.set_title(f"{row['task']} ({_short_policy(row['policy'])})", fontsize=9)
+        ax.grid(True, axis="y", alpha=0.3)
+    for ax in grid[:, 0]:
+        ax.set_ylabel("stiffness [N/m]")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Adaptor: stiffness per phase (bars: mean, whiskers: min..max)")
     return _save(fig, path, dpi)

@@ -1,8 +1,13 @@
-"""Runs the two-stage protocol over tasks x seeds x stages, locally in a process pool.
+"""Runs the two-stage protocol over tasks x seeds x stages, locally or in a process pool.
 
-Each job is one (task, stage, seeds) block run in one process with one env instance, so the
-simulator is built once per block. Results come back as plain dicts; traces of every episode are
-written to ``out/traces/<task>_<stage>_<seed>.npz``.
+Every episode is one job. Sequentially (``workers=1``) and in each pool worker, one env is built and
+kept for all the episodes that process runs (``_EnvCache``: rebuilt only when the task changes;
+LIBERO takes ~5 s per build); ``env.reset(seed)`` sets the whole initial state, so the records do not
+depend on which process ran which episode (``tests/test_eval_workers.py``). Results come back as
+plain dicts; traces of every episode are written (via a rename: never half-written) to
+``out/traces/<task>_<stage>_<seed>.npz``.
+With a ``journal`` (``evaluation/journal.py``) each record is appended and fsync-ed the moment it
+is back, and the episodes the journal already holds are skipped (``eval --resume``).
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from multiprocessing.util import Finalize
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +26,7 @@ import numpy as np
 from compliantvla import tasks
 from compliantvla.coach.factory import CoachSpec, build_coach
 from compliantvla.envs.base import Env
+from compliantvla.evaluation.journal import EpisodeJournal, EpisodeKey
 from compliantvla.evaluation.protocol import ProtocolConfig, run_episode
 from compliantvla.formats import STAGES, Stage
 from compliantvla.policies.factory import PolicySpec, make_policy
@@ -73,6 +80,110 @@ def validate_tasks(task_list: tuple[str, ...]) -> None:
     tasks.validate_task_ids(task_list)
 
 
+def policy_label(spec: PolicySpec) -> str:
+    """The policy part of an ``EpisodeKey``: which configured policy ran (not the object's name)."""
+    if spec.kind == "replay":
+        return f"replay:{spec.replay_path}"
+    if spec.kind == "module":
+        return f"module:{spec.factory}"
+    if spec.kind == "scripted":
+        return "scripted"
+    return f"{spec.kind}@{spec.host}:{spec.resolved_port}"
+
+
+def coach_label(spec: str | CoachSpec, stage: str) -> str:
+    """The coach part of an ``EpisodeKey``: the configured kind, ``"none"`` in the baseline stage."""
+    if stage != Stage.ADAPTOR:
+        return "none"
+    return spec if isinstance(spec, str) else spec.kind
+
+
+def episode_keys(cfg: EvalConfig) -> list[EpisodeKey]:
+    """Every episode of ``cfg`` in run order: task, stage, seed (the order the jobs are queued in)."""
+    label = policy_label(cfg.policy)
+    return [
+        EpisodeKey(task, stage, label, coach_label(cfg.coach, stage), float(cfg.severity), seed)
+        for task in cfg.tasks
+        for stage in cfg.stages
+        for seed in cfg.seeds
+    ]
+
+
+class _EnvCache:
+    """At most one env per process, kept across episodes; rebuilt when the task (or rendering)
+    changes. One env only, so two rendering envs never share a process (EGL contexts)."""
+
+    def __init__(self) -> None:
+        self.key: tuple[str, bool] | None = None
+        self.env: Env | None = None
+        self.builds = 0  # how many envs this process built (tests check the reuse)
+
+    def get(self, task: str, render: bool) -> Env:
+        if self.env is not None and self.key == (task, render):
+            return self.env
+        self.close()
+        self.env = make_env(task, render=render)
+        self.key = (task, render)
+        self.builds += 1
+        return self.env
+
+    def close(self) -> None:
+        env, self.env, self.key = self.env, None, None
+        if env is not None:
+            env.close()
+
+
+_WORKER_ENVS: _EnvCache | None = None  # the pool worker's own cache (set by _init_worker)
+
+
+def _needs_render(cfg: EvalConfig, stage: str) -> bool:
+    coach_images = stage == Stage.ADAPTOR and _coach_needs_images(cfg.coach)
+    return cfg.protocol.frame_every_steps > 0 or coach_images or cfg.policy.needs_images
+
+
+def _save_trace(path: Path, trace: dict) -> None:
+    """Write a trace ``.npz`` via a temporary file and a rename: a kill mid-write never leaves a
+    truncated trace behind a record the journal holds."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(
+            f, **{k: np.asarray(v, dtype=str if k == "phase" else None) for k, v in trace.items()}
+        )
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _run_one(
+    task: str, stage: str, seed: int, cfg: EvalConfig, trace_dir: str | None, envs: _EnvCache
+) -> dict:
+    """One episode on the process's cached env; returns its record (trace written when asked)."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    env = envs.get(task, _needs_render(cfg, stage))
+    policy = make_policy(cfg.policy, task, cfg.severity, env)
+    coach = make_coach(cfg.coach, task, seed) if stage == Stage.ADAPTOR else None
+    try:
+        record, trace, _ = run_episode(env, policy, stage, seed, coach, cfg.protocol)
+    finally:
+        if hasattr(policy, "close"):
+            policy.close()  # network clients: one connection per episode
+    record["severity"] = cfg.severity
+    if trace_dir:
+        _save_trace(Path(trace_dir) / f"{task}_{stage}_{seed}.npz", trace)
+    return record
+
+
+def _worker_job(
+    task: str, stage: str, seed: int, cfg: EvalConfig, trace_dir: str | None
+) -> tuple[dict, int, int]:
+    """A pool job: one episode on the worker's kept env; returns (record, worker pid, envs the
+    worker has built so far)."""
+    global _WORKER_ENVS
+    if _WORKER_ENVS is None:  # a pool made without _init_worker
+        _WORKER_ENVS = _EnvCache()
+    return _run_one(task, stage, seed, cfg, trace_dir, _WORKER_ENVS), os.getpid(), _WORKER_ENVS.builds
+
+
 def _run_block(
     task: str,
     stage: str,
@@ -81,31 +192,16 @@ def _run_block(
     trace_dir: str | None,
     on_episode: Callable[[dict], None] | None = None,
 ) -> list[dict]:
-    """Episodes of one (task, stage) on one env instance (built once: LIBERO takes ~5 s)."""
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-    coach_images = stage == Stage.ADAPTOR and _coach_needs_images(cfg.coach)
-    needs_render = cfg.protocol.frame_every_steps > 0 or coach_images or cfg.policy.needs_images
-    env = make_env(task, render=needs_render)
+    """Episodes of one (task, stage) on one env instance, built once and closed at the end."""
+    envs = _EnvCache()
     out = []
     try:
         for seed in seeds:
-            policy = make_policy(cfg.policy, task, cfg.severity, env)
-            coach = make_coach(cfg.coach, task, seed) if stage == Stage.ADAPTOR else None
-            record, trace, _ = run_episode(env, policy, stage, seed, coach, cfg.protocol)
-            if hasattr(policy, "close"):
-                policy.close()  # network clients: one connection per episode
-            record["severity"] = cfg.severity
-            if trace_dir:
-                np.savez_compressed(
-                    Path(trace_dir) / f"{task}_{stage}_{seed}.npz",
-                    **{k: np.asarray(v, dtype=str if k == "phase" else None) for k, v in trace.items()},
-                )
-            out.append(record)
+            out.append(_run_one(task, stage, seed, cfg, trace_dir, envs))
             if on_episode:
-                on_episode(record)
+                on_episode(out[-1])
     finally:
-        env.close()
+        envs.close()
     return out
 
 
@@ -129,6 +225,16 @@ def _exit_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
 
 
+def _init_worker(parent_pid: int) -> None:
+    """Pool-worker initializer: exit with the parent, and one env cache kept for the worker's life
+    (closed when the pool shuts the worker down)."""
+    global _WORKER_ENVS
+    _exit_with_parent(parent_pid)
+    _WORKER_ENVS = _EnvCache()
+    # multiprocessing runs these finalizers on a worker's normal exit (atexit does not run there)
+    Finalize(None, _WORKER_ENVS.close, exitpriority=10)
+
+
 def load_trace(path: str | os.PathLike) -> dict:
     """A trace ``.npz`` (``plots.load_trace``: a truncated file is a one-line ``ValueError``)."""
     from compliantvla.evaluation.plots import load_trace as read_trace
@@ -140,31 +246,56 @@ def run_eval(
     cfg: EvalConfig,
     out_dir: str | os.PathLike | None = None,
     on_episode: Callable[[dict], None] | None = None,
+    journal: EpisodeJournal | None = None,
+    stats: dict | None = None,
 ) -> list[dict]:
-    """Run every (task, stage, seed) episode; returns the records in task, seed, stage order."""
+    """Run every (task, stage, seed) episode of ``cfg``; returns the records run now, in task, seed,
+    stage order.
+
+    ``journal``: episodes it already holds are skipped, each new record is appended (fsync-ed) the
+    moment it is back, before ``on_episode`` sees it. ``stats`` (a dict) receives ``env_builds``: how
+    many envs were built in all (one per process and task when they are kept, as they should be).
+    """
     validate_tasks(cfg.tasks)
     trace_dir = None
     if out_dir is not None:
         trace_dir = str(Path(out_dir) / "traces")
         Path(trace_dir).mkdir(parents=True, exist_ok=True)
-    seeds = cfg.seeds
-    n_chunks = max(1, min(cfg.workers, len(seeds)))
-    blocks = [(t, s, seeds[i::n_chunks]) for t in cfg.tasks for s in cfg.stages for i in range(n_chunks)]
+    done = journal.done if journal is not None else frozenset()
+    jobs = [k for k in episode_keys(cfg) if k not in done]
     records: list[dict] = []
-    if cfg.workers <= 1:
-        for task, stage, block in blocks:
-            records.extend(_run_block(task, stage, block, cfg, trace_dir, on_episode))
+
+    def finished(key: EpisodeKey, rec: dict) -> None:
+        if journal is not None:
+            journal.append(key, rec)
+        records.append(rec)
+        if on_episode:
+            on_episode(rec)
+
+    builds = 0
+    if cfg.workers <= 1 or len(jobs) <= 1:
+        envs = _EnvCache()
+        try:
+            for key in jobs:
+                finished(key, _run_one(key.task, key.stage, key.seed, cfg, trace_dir, envs))
+        finally:
+            builds = envs.builds
+            envs.close()
     else:
-        # One seed per job keeps the progress bar live; envs are rebuilt per job (~0.3 s).
+        # One episode per job keeps the workers balanced and the progress live; each worker keeps
+        # its env across jobs (_init_worker), so an env is built once per worker and task.
+        worker_builds: dict[int, int] = {}
         with ProcessPoolExecutor(
-            max_workers=cfg.workers, initializer=_exit_with_parent, initargs=(os.getpid(),)
+            max_workers=min(cfg.workers, len(jobs)), initializer=_init_worker, initargs=(os.getpid(),)
         ) as pool:
-            futs = [pool.submit(_run_block, t, s, [seed], cfg, trace_dir) for t, s, b in blocks for seed in b]
+            futs = {pool.submit(_worker_job, k.task, k.stage, k.seed, cfg, trace_dir): k for k in jobs}
             for fut in as_completed(futs):
-                recs = fut.result()
-                records.extend(recs)
-                if on_episode:
-                    on_episode(recs[0])
+                rec, pid, n_built = fut.result()
+                worker_builds[pid] = max(n_built, worker_builds.get(pid, 0))
+                finished(futs[fut], rec)
+        builds = sum(worker_builds.values())
+    if stats is not None:
+        stats["env_builds"] = builds
     order = {t: i for i, t in enumerate(cfg.tasks)}
     records.sort(key=lambda r: (order[r["task"]], r["seed"], STAGES.index(r["stage"])))
     return records
