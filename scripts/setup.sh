@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up everything from nothing on Debian/Ubuntu with Python 3.11: headless GL libraries (apt),
-# a virtual environment in .venv, and the package with its MuJoCo, openpi-protocol, VLM and dev extras.
+# a virtual environment in .venv, and the package with its MuJoCo, openpi-protocol, VLM, Franka and dev extras.
 # `--core`: only what the R1/R2 Quickstart needs (no Vulkan, ManiSkill, torch or LIBERO).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,6 +10,11 @@ if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
   if ! ldconfig -p | grep -q libEGL_mesa; then
     apt-get update -q
     DEBIAN_FRONTEND=noninteractive apt-get install -y -q libegl1 libegl-mesa0 libgl1 libgles2 libosmesa6 >/dev/null
+  fi
+  # headless Chromium: tests/test_html_report.py opens report.html in it (works offline)
+  if [ "$CORE" = 0 ] && ! command -v chromium >/dev/null 2>&1; then
+    apt-get update -q
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends chromium >/dev/null
   fi
 fi
 # ManiSkill3 (tasks T1, T2) needs a Vulkan device even without rendering: Debian 12's own lavapipe
@@ -26,7 +31,7 @@ PY=${PYTHON:-$(command -v python3.11 || command -v python3)}
 "$PY" -c 'import sys; assert sys.version_info[:2] == (3, 11), f"need Python 3.11, got {sys.version}"'
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[mujoco,openpi,vlm,dev]"
+.venv/bin/python -m pip install -q -e ".[mujoco,openpi,vlm,franka,dev]"
 if [ "$CORE" = 0 ]; then
   # ManiSkill3 for T1/T2 (the `maniskill` extra; sapien 3.0.3, mplib, pin; keeps mujoco==3.17.0).
   # torch first, pinned to the CPU build: a bare dependency on torch pulls a multi-GB CUDA build.

@@ -1,4 +1,4 @@
-"""The ``compliantvla`` command line: eval, run, serve, coach, plot, bench.
+"""The ``compliantvla`` command line: eval, run, serve, coach, plot, report, bench.
 
 Errors a user can act on (a bad id, value or path, a server that is not up, a missing environment
 variable) end as one line on stderr, ``compliantvla <subcommand>: <what>``, with exit code 2 (bad
@@ -27,9 +27,11 @@ from compliantvla import __version__
 from compliantvla.coach.factory import COACH_KINDS
 from compliantvla.config_cli import Configs, add_knob_args, config_meta, explicit_dests, resolve
 from compliantvla.formats import APPROACH_GATES, STAGES, Stage
+from compliantvla.robots.cli_franka import add_robot_run_args, add_robot_sim_parser
 from compliantvla.tasks import TASK_IDS
 
 if TYPE_CHECKING:
+    from compliantvla.evaluation.journal import EpisodeJournal
     from compliantvla.policies.factory import PolicySpec
 
 
@@ -328,12 +330,30 @@ def _policy_description(spec: PolicySpec) -> str:
     return f"{spec.kind} policy server at {spec.host}:{spec.resolved_port} (metadata per episode)"
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+def _open_journal(args: argparse.Namespace, out: Path, run_meta: dict) -> EpisodeJournal:
+    """``out/episodes.jsonl``: continued with ``--resume`` (same knobs, or a one-line error), else
+    started anew (an earlier run's file is replaced, as its results.json is)."""
+    from compliantvla.evaluation.journal import JOURNAL_FILE, EpisodeJournal
 
+    config = config_meta(_configs(args))
+    meta = _meta(args, run_meta)
+    path = out / JOURNAL_FILE
+    if not getattr(args, "resume", False):
+        return EpisodeJournal.start(path, config, meta)
+    for tmp in out.glob("**/traces/.*.tmp"):  # traces a kill cut short (never renamed into place)
+        tmp.unlink(missing_ok=True)
+    return EpisodeJournal.resume(
+        path, config, meta, warn=lambda text: print(f"compliantvla {args.cmd}: {text}", file=sys.stderr)
+    )
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
     from compliantvla.evaluation import plots, report
+    from compliantvla.evaluation.html_report import write_report
+    from compliantvla.evaluation.journal import sort_records
     from compliantvla.evaluation.metrics import paired_differences, summarize
-    from compliantvla.evaluation.runner import EvalConfig, run_eval, validate_tasks
+    from compliantvla.evaluation.progress import ProgressLine
+    from compliantvla.evaluation.runner import EvalConfig, episode_keys, run_eval, validate_tasks
     from compliantvla.formats import check_choice
 
     tasks = _tasks(args.tasks)
@@ -365,32 +385,25 @@ def cmd_eval(args: argparse.Namespace) -> int:
     severities = args.severity
     total = len(severities) * len(tasks) * len(stages) * args.episodes
     t0 = time.perf_counter()
-    records: list[dict] = []
-    with Progress(
-        TextColumn("[bold]eval"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("{task.description}"),
-    ) as prog:
-        bar = prog.add_task("", total=total)
-
-        def on_episode(rec: dict) -> None:
-            prog.update(
-                bar,
-                advance=1,
-                description=f"{rec['task']} {rec['stage']} seed {rec['seed']}: {rec['outcome']}",
-            )
-
+    run_meta = {"tasks": list(tasks), "episodes": args.episodes, "seed": args.seed}
+    journal = _open_journal(args, out, run_meta)
+    keys = {k for sev in severities for k in episode_keys(dataclasses.replace(cfg, severity=sev))}
+    resumed = len(keys & journal.done)
+    progress = ProgressLine(total=total, resumed=resumed)
+    progress.start()
+    try:
         for sev in severities:
             # One severity: traces in out/traces; a sweep: out/severity_<s>/traces per severity.
             sub = out if len(severities) == 1 else out / f"severity_{sev:g}"
-            records += run_eval(dataclasses.replace(cfg, severity=sev), sub, on_episode)
+            run_eval(dataclasses.replace(cfg, severity=sev), sub, progress.update, journal=journal)
+    finally:
+        progress.close()
+        journal.close()
     wall = time.perf_counter() - t0
+    # results.json is derived from the journal: this run's episodes and those it resumed
+    records = sort_records(journal.records, tasks, severities)
     result = report.write_results(
-        out,
-        records,
-        _meta(args, {"tasks": list(tasks), "episodes": args.episodes, "seed": args.seed, "wall_s": wall}),
+        out, records, _meta(args, {**run_meta, "wall_s": wall, "resumed_episodes": resumed})
     )
     summary = summarize(records)
     report.print_table(summary, paired_differences(records))
@@ -413,6 +426,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             sev_of = {r["policy"]: float(r["severity"]) for r in records if r.get("severity") is not None}
             plots.plot_robustness(summary, sev_of, plot_dir / "robustness.png")
         print(f"plots: {plot_dir}")
+        files = write_report(out)
+        print(f"report: {files.html} ({files.markdown.name} beside it)")
     print(f"results: {out / report.RESULTS_JSON} ({len(result['episodes'])} episodes, {wall:.0f} s)")
     return _explain_failures(args, records)
 
@@ -463,6 +478,11 @@ def _explain_failures(args: argparse.Namespace, records: list[dict]) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if getattr(args, "robot", "sim") == "franka":  # the real-robot path (robots/cli_franka.py)
+        from compliantvla.robots.cli_franka import cmd_run_franka
+
+        # this module's helpers, passed in: under `python -m compliantvla.cli` it is __main__
+        return cmd_run_franka(args, _configs, _out_dir, UserError)
     if len(args.severity) != 1:
         raise UserError("run takes one --severity value (eval takes a list)")
     from compliantvla.evaluation import plots, report
@@ -710,6 +730,23 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from compliantvla.evaluation.html_report import write_report
+
+    src = Path(args.results)
+    if not src.is_dir():
+        what = "is a file, not a folder" if src.exists() else "no such folder"
+        raise UserError(f"{args.results}: {what} (an `eval --out` folder)")
+    if not (src / "results.json").exists() and not (src / "episodes.jsonl").exists():
+        raise UserError(
+            f"{args.results}: holds neither results.json nor episodes.jsonl (an `eval --out` folder)"
+        )
+    files = write_report(src, warn=lambda text: print(f"compliantvla {args.cmd}: {text}", file=sys.stderr))
+    print(files.markdown)
+    print(files.html)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from compliantvla.bench import run_tick_benchmark
@@ -749,7 +786,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--workers", type=_positive_int, default=min(2, os.cpu_count() or 1), help="worker processes"
     )
-    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-plots", action="store_true", help="no figures and no report (results files only)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out: episodes its episodes.jsonl holds are not run again (the "
+        "knobs must be the same; tasks, episodes and severities may grow)",
+    )
     _add_protocol_args(p)
     p.set_defaults(func=cmd_eval, subparser=p)
 
@@ -778,6 +821,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="save camera frames every k env steps (0: none)",
     )
     _add_protocol_args(p)
+    add_robot_run_args(p)
     p.set_defaults(func=cmd_run, subparser=p)
 
     p = sub.add_parser("serve", help="serve a policy over the openpi websocket protocol", parents=[common])
@@ -862,6 +906,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("results")
     p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser(
+        "report",
+        help="write report.md and a self-contained report.html for an eval folder",
+        parents=[common],
+    )
+    p.add_argument(
+        "results", help="an `eval --out` folder (results.json, or the episodes.jsonl of a run cut short)"
+    )
+    p.set_defaults(func=cmd_report)
+
+    add_robot_sim_parser(sub, common)
 
     p = sub.add_parser("bench", help="VIC tick vs. mj_step timing on the R2 scene", parents=[common])
     p.add_argument("--ticks", type=_positive_int, default=5000)
