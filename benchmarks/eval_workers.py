@@ -24,19 +24,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from compliantvla.evaluation.protocol import ProtocolConfig
-from compliantvla.evaluation.runner import EvalConfig, run_eval
-
-TIMING_KEYS = {
-    "wall_s",
-    "env_step_rate_hz",
-    "policy_latency_mean_s",
-    "policy_latency_max_s",
-    "stall_wait_s",
-    "stall_wait_max_s",
-    "first_chunk_wait_s",
-    "coach_stats",
-    "advice_log",
-}
+from compliantvla.evaluation.runner import TIMING_KEYS, EvalConfig, run_eval
 
 
 def _cpu_s() -> float:

@@ -14,20 +14,7 @@ import numpy as np
 from compliantvla.evaluation.plots import load_trace
 from compliantvla.evaluation.progress import ProgressLine, format_duration
 from compliantvla.evaluation.protocol import ProtocolConfig
-from compliantvla.evaluation.runner import EvalConfig, run_eval
-
-# timings and counters of wall time: they differ between any two runs, whatever the workers
-TIMING_KEYS = {
-    "wall_s",
-    "env_step_rate_hz",
-    "policy_latency_mean_s",
-    "policy_latency_max_s",
-    "stall_wait_s",
-    "stall_wait_max_s",
-    "first_chunk_wait_s",
-    "coach_stats",
-    "advice_log",
-}
+from compliantvla.evaluation.runner import TIMING_KEYS, EvalConfig, run_eval
 
 
 def _comparable(records: list[dict]) -> list[dict]:

@@ -205,6 +205,22 @@ def _run_block(
     return out
 
 
+# Record fields that hold wall time or wall-clock counters: they differ between any two runs of
+# the same episodes (compare records without them, e.g. --workers 1 against --workers 2).
+TIMING_KEYS = frozenset(
+    {
+        "wall_s",
+        "env_step_rate_hz",
+        "policy_latency_mean_s",
+        "policy_latency_max_s",
+        "stall_wait_s",
+        "stall_wait_max_s",
+        "first_chunk_wait_s",
+        "coach_stats",
+        "advice_log",
+    }
+)
+
 PARENT_WATCH_PERIOD_S = 0.2  # how often a pool worker checks that the evaluation is still alive
 
 
