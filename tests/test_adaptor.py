@@ -1,5 +1,6 @@
 """The adaptor never waits for its coach: a coach that takes 2 s per reply does not slow the loop."""
 
+import threading
 import time
 
 import numpy as np
@@ -28,6 +29,20 @@ class SleepyCoach:
         return Advice(Phase.CONTACT, self.k, 0.15 * self.k, "slow advice", self.name)
 
 
+class StuckCoach(SleepyCoach):
+    """Answers only once ``release`` is set (at most 60 s): slower than any episode of the test,
+    however loaded the machine (a fixed 2 s sleep replied within the episode on a busy CI box)."""
+
+    def __init__(self):
+        super().__init__()
+        self.release = threading.Event()
+
+    def advise(self, inp):
+        self.calls += 1
+        self.release.wait(60.0)
+        return Advice(Phase.CONTACT, self.k, 0.15 * self.k, "slow advice", self.name)
+
+
 class BrokenCoach:
     name = "broken"
     needs_images = False
@@ -48,12 +63,17 @@ def env():
 
 
 def test_slow_coach_does_not_block_the_control_loop(env):
-    """Same episode with an instant coach and a 2 s coach: equal env-step rate, stale advice used."""
-    cfg = ProtocolConfig(max_env_steps=60)
+    """Same episode with an instant coach and a coach that never answers within it: equal env-step
+    rate, stale advice used. The request timeout is longer than the episode (the default 5 s
+    would drop the stuck request and send a second on a machine where the episode takes > 5 s)."""
+    cfg = ProtocolConfig(max_env_steps=60, adaptor=AdaptorConfig(coach_timeout_s=120.0))
     rec_fast, _, _ = run_episode(env, stand_in("R2", 1.0), "adaptor", 0, None, cfg)
-    slow = SleepyCoach(2.0)
+    slow = StuckCoach()
     t0 = time.perf_counter()
-    rec_slow, trace, _ = run_episode(env, stand_in("R2", 1.0), "adaptor", 0, slow, cfg)
+    try:
+        rec_slow, trace, _ = run_episode(env, stand_in("R2", 1.0), "adaptor", 0, slow, cfg)
+    finally:
+        slow.release.set()
     wall = time.perf_counter() - t0
     # 60 env steps = 3 s of sim time; with the coach blocking it would take >= 2 s per query.
     assert wall < max(1.5, 3 * rec_fast["wall_s"])
