@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up everything from nothing on Debian/Ubuntu with Python 3.11: headless GL libraries (apt),
-# a virtual environment in .venv, and the package with its MuJoCo, openpi-protocol, VLM, Franka and dev extras.
+# a virtual environment in .venv, and the package with its MuJoCo, openpi-protocol, VLM, Franka,
+# video (OpenCV, --record video) and dev extras.
 # `--core`: only what the R1/R2 Quickstart needs (no Vulkan, ManiSkill, torch or LIBERO).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -31,7 +32,7 @@ PY=${PYTHON:-$(command -v python3.11 || command -v python3)}
 "$PY" -c 'import sys; assert sys.version_info[:2] == (3, 11), f"need Python 3.11, got {sys.version}"'
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[mujoco,openpi,vlm,franka,dev]"
+.venv/bin/python -m pip install -q -e ".[mujoco,openpi,vlm,franka,video,dev]"
 if [ "$CORE" = 0 ]; then
   # ManiSkill3 for T1/T2 (the `maniskill` extra; sapien 3.0.3, mplib, pin; keeps mujoco==3.17.0).
   # torch first, pinned to the CPU build: a bare dependency on torch pulls a multi-GB CUDA build.

@@ -163,6 +163,29 @@ def _impedance_range(text: str) -> tuple[float, float]:
     return lo, hi
 
 
+RECORD_KINDS = ("video",)  # --record (evaluation/runner.py RECORD_KINDS)
+
+
+def _record_kinds(text: str) -> tuple[str, ...]:
+    """``--record video[,...]``: what each episode saves beyond its trace."""
+    kinds = tuple(dict.fromkeys(v.strip() for v in text.split(",") if v.strip()))
+    bad = [k for k in kinds if k not in RECORD_KINDS]
+    if bad or not kinds:
+        raise argparse.ArgumentTypeError(f"expected some of {', '.join(RECORD_KINDS)}, got {text!r}")
+    return kinds
+
+
+def _check_recording(args: argparse.Namespace) -> None:
+    """``--record video`` needs OpenCV: say so in one line before any episode runs."""
+    if "video" in args.record:
+        from compliantvla.evaluation.video import VideoUnavailableError, require_cv2
+
+        try:
+            require_cv2()
+        except VideoUnavailableError as err:
+            raise UserError(str(err), code=1) from None
+
+
 def _add_protocol_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--severity",
@@ -286,6 +309,30 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
         "tables of field = value), or JSON (the same nesting; a results.json or episode.json gives "
         "the config its run recorded); flags given override it",
     )
+    p.add_argument(
+        "--tick-log",
+        action="store_true",
+        help="keep each episode's physics-rate wrench, alpha and applied K (float32, compressed) "
+        "beside its trace: traces/<task>_<stage>_<seed>.ticks.npz (eval), ticks.npz (run)",
+    )
+    p.add_argument(
+        "--record",
+        type=_record_kinds,
+        default=(),
+        metavar="KINDS",
+        help="what else each episode saves: video (an mp4 of both cameras side by side with a force "
+        "and stiffness overlay, a frame every --video-every env steps: videos/<task>_<stage>_<seed>.mp4 "
+        "(eval), "
+        "episode.mp4 (run); renders the cameras, so it costs time; default: none)",
+    )
+    p.add_argument(
+        "--video-every",
+        type=_positive_int,
+        default=1,
+        metavar="K",
+        help="--record video: a frame every K env steps (rendering is the cost: ~90 ms a frame for "
+        "both cameras on a CPU)",
+    )
     add_knob_args(p)
 
 
@@ -313,6 +360,10 @@ def _meta(args: argparse.Namespace, extra: dict | None = None) -> dict:
         # every knob's effective value (defaults, --config file, flags), as `--config` reads it back
         "config": config_meta(cfgs),
         "config_file": getattr(args, "config", None),
+        # what the episodes kept beyond their traces (never changes an episode)
+        "tick_log": bool(getattr(args, "tick_log", False)),
+        "record": list(getattr(args, "record", ())),
+        "video_every_steps": getattr(args, "video_every", 1),
         "python": platform.python_version(),
         "created_unix_s": time.time(),
     }
@@ -341,6 +392,8 @@ def _open_journal(args: argparse.Namespace, out: Path, run_meta: dict) -> Episod
     if not getattr(args, "resume", False):
         return EpisodeJournal.start(path, config, meta)
     for tmp in out.glob("**/traces/.*.tmp"):  # traces a kill cut short (never renamed into place)
+        tmp.unlink(missing_ok=True)
+    for tmp in out.glob("**/videos/.*.tmp.mp4"):  # videos likewise
         tmp.unlink(missing_ok=True)
     return EpisodeJournal.resume(
         path, config, meta, warn=lambda text: print(f"compliantvla {args.cmd}: {text}", file=sys.stderr)
@@ -376,7 +429,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         workers=args.workers,
         protocol=cfgs.protocol,
         policy=cfgs.policy,
+        tick_log=args.tick_log,
+        record=args.record,
+        video_every_steps=args.video_every,
     )
+    _check_recording(args)
     if Stage.ADAPTOR in stages and cfgs.coach.kind in ("openai", "replay"):
         from compliantvla.evaluation.runner import make_coach
 
@@ -481,13 +538,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     if getattr(args, "robot", "sim") == "franka":  # the real-robot path (robots/cli_franka.py)
         from compliantvla.robots.cli_franka import cmd_run_franka
 
+        if args.tick_log or args.record:
+            raise UserError("--tick-log and --record are for the simulated tasks (not --robot franka)")
+
         # this module's helpers, passed in: under `python -m compliantvla.cli` it is __main__
         return cmd_run_franka(args, _configs, _out_dir, UserError)
     if len(args.severity) != 1:
         raise UserError("run takes one --severity value (eval takes a list)")
     from compliantvla.evaluation import plots, report
-    from compliantvla.evaluation.protocol import run_episode
-    from compliantvla.evaluation.runner import make_coach, make_env, validate_tasks
+    from compliantvla.evaluation.protocol import EpisodeRecording, run_episode
+    from compliantvla.evaluation.runner import make_coach, make_env, save_tick_log, validate_tasks
     from compliantvla.policies.factory import make_policy
 
     tasks = _tasks(args.task)
@@ -498,15 +558,36 @@ def cmd_run(args: argparse.Namespace) -> int:
     args.task = tasks[0]
     cfgs = _configs(args)
     protocol = cfgs.protocol
+    _check_recording(args)
     out = _out_dir(args.out)
     coach = make_coach(cfgs.coach, args.task, args.seed) if args.stage == Stage.ADAPTOR else None
     render = protocol.frame_every_steps > 0 or (coach is not None and coach.needs_images)
-    env = make_env(args.task, render=render or cfgs.policy.needs_images)
+    video = "video" in args.record  # rendering costs time: only when a video is asked for
+    env = make_env(args.task, render=render or cfgs.policy.needs_images or video)
+    recording = EpisodeRecording(tick_log=args.tick_log, video_every_steps=args.video_every)
     try:
+        if video:
+            from compliantvla.evaluation.video import EpisodeVideo
+
+            recording.video = EpisodeVideo(
+                out / "episode.mp4",
+                fps=env.task.control_hz / args.video_every,  # video time = episode time
+                force_limit_n=protocol.force_limit_n,
+                title=f"{args.task} {args.stage} seed {args.seed}",
+            )
         policy = make_policy(cfgs.policy, args.task, args.severity[0], env)
-        record, trace, frames = run_episode(env, policy, args.stage, args.seed, coach, protocol)
+        record, trace, frames = run_episode(env, policy, args.stage, args.seed, coach, protocol, recording)
+        ticks_per_step = env.task.ticks_per_step
+    except BaseException:
+        if recording.video is not None:
+            recording.video.abort()
+        raise
     finally:
         env.close()
+    if recording.video is not None:
+        recording.video.close()
+    if args.tick_log:
+        save_tick_log(out / "ticks.npz", recording.ticks, ticks_per_step)
     record["severity"] = args.severity[0]
     np.savez_compressed(
         out / "trace.npz", **{k: np.asarray(v, dtype=str if k == "phase" else None) for k, v in trace.items()}

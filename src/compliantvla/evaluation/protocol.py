@@ -21,9 +21,12 @@ and when the hold ended (``hold_start_speed_m_per_s``, ``hold_end_speed_m_per_s`
 
 from __future__ import annotations
 
+import dataclasses
+import enum
+import json
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -46,7 +49,19 @@ from compliantvla.policies.chunking import ChunkExecutor, ChunkingConfig
 from compliantvla.rotations import mat_to_rotvec
 from compliantvla.safety import ForceMonitor
 
-__all__ = ["OUTCOMES", "STAGES", "EpisodeStepper", "ProtocolConfig", "run_episode", "stiffness_by_phase"]
+__all__ = [
+    "OUTCOMES",
+    "STAGES",
+    "EpisodeRecording",
+    "EpisodeStepper",
+    "FrameSink",
+    "ProtocolConfig",
+    "TickLog",
+    "run_episode",
+    "stiffness_by_phase",
+]
+
+N_ARM_JOINTS = 7  # every backend's arm (Franka Panda / FR3) has 7 joints
 
 
 @dataclass(frozen=True)
@@ -105,12 +120,30 @@ def _trace_buffers(n: int) -> dict[str, Any]:
         "lead_bound_m": np.zeros((n, 3)),
         "in_contact": np.zeros(n, dtype=bool),
         "hold": np.zeros(n, dtype=bool),  # a zero-motion step after the policy was lost
+        # what the arm was told and did (both stages)
+        "action": np.zeros((n, 7)),  # the row applied this env step [dx dy dz drx dry drz gripper]
+        "joint_pos_rad": np.zeros((n, N_ARM_JOINTS)),  # after the step
+        # the last tick's commanded joint torques (TORQUE_SOURCES says what per backend and stage;
+        # NaN where the backend does not expose them)
+        "joint_torque_nm": np.full((n, N_ARM_JOINTS), np.nan),
     }
 
 
-def _record_step(tr: dict[str, Any], i: int, s: RobotState, action: np.ndarray, adaptor, base_k) -> None:
+def _record_step(
+    tr: dict[str, Any],
+    i: int,
+    s: RobotState,
+    action: np.ndarray,
+    adaptor,
+    base_k,
+    torque_nm: np.ndarray | None = None,
+) -> None:
     """Write env step ``i`` into the trace buffers."""
     tr["time_s"][i] = s.time_s
+    tr["action"][i] = action[:7]
+    tr["joint_pos_rad"][i] = s.q_rad[:N_ARM_JOINTS]
+    if torque_nm is not None:
+        tr["joint_torque_nm"][i] = torque_nm[:N_ARM_JOINTS]
     tr["wrench_n"][i] = s.wrench_base_n
     tr["ee_pos_m"][i] = s.tcp_pos_base_m
     tr["ee_rotvec_rad"][i] = mat_to_rotvec(s.tcp_rot_base)
@@ -139,6 +172,98 @@ def _record_step(tr: dict[str, Any], i: int, s: RobotState, action: np.ndarray, 
 
 def _tcp_speed_m_per_s(s: RobotState) -> float:
     return float(np.linalg.norm(s.jac_base[:3] @ s.dq_rad_per_s))
+
+
+# What the trace's ``joint_torque_nm`` holds, by (backend, stage): always the last physics tick of
+# the env step. The adaptor stage records its VIC's output on every backend; the baseline stage
+# reads the benchmark controller's torques where the simulator holds them in its actuator controls.
+TORQUE_SOURCES: dict[tuple[str, str], str] = {
+    ("mujoco", "baseline"): "the baseline Cartesian impedance's joint torques (MuJoCo data.ctrl)",
+    ("libero", "baseline"): "robosuite OSC_POSE's joint torques (MuJoCo data.ctrl of the arm actuators)",
+    ("maniskill", "baseline"): "none: pd_ee_delta_pose's joint PD runs inside SAPIEN (NaN)",
+}
+ADAPTOR_TORQUE_SOURCE = "the adaptor VIC's joint torques (Adaptor.tick's output, before the actuator clamp)"
+
+
+def torque_source(backend: str, stage: str) -> str:
+    """What ``joint_torque_nm`` in a trace of ``backend`` and ``stage`` holds (``TORQUE_SOURCES``)."""
+    if stage == Stage.ADAPTOR:
+        return ADAPTOR_TORQUE_SOURCE
+    return TORQUE_SOURCES.get((backend, stage), "none (NaN)")
+
+
+def _baseline_torque_nm(env: Env) -> np.ndarray | None:
+    """The baseline controller's last commanded arm torques [Nm], or None where the env does not
+    hold them: MuJoCo backends keep them in ``data.ctrl`` (LIBERO at its arm actuators' indices);
+    ManiSkill's joint PD runs inside the physics engine and exposes none."""
+    ctrl = getattr(getattr(env, "data", None), "ctrl", None)
+    if ctrl is None:
+        return None
+    idx = getattr(env, "_arm_act", slice(0, N_ARM_JOINTS))
+    out = np.asarray(ctrl[idx], dtype=np.float64)
+    return out if out.shape == (N_ARM_JOINTS,) else None
+
+
+class TickLog:
+    """Physics-rate samples of one episode (``--tick-log``): the wrench the 1 kHz force monitor saw,
+    alpha and the applied translational stiffness K, one row per physics tick, float32 (half the
+    size; the 1 kHz verdict recomputed from these rows is the record's unless a sample lies within
+    float32 rounding, ~2e-6 N at 30 N, of the limit)."""
+
+    def __init__(self) -> None:
+        self._blocks: dict[str, list[np.ndarray]] = {"wrench_n": [], "alpha": [], "stiffness_n_per_m": []}
+
+    def add_block(self, wrench_n: np.ndarray, alpha: np.ndarray, stiffness_n_per_m: np.ndarray) -> None:
+        """One env step's ticks: (ticks, 6) wrenches, (ticks, 3) alpha and (ticks, 3) K [N/m]."""
+        self._blocks["wrench_n"].append(np.asarray(wrench_n, dtype=np.float32))
+        self._blocks["alpha"].append(np.asarray(alpha, dtype=np.float32))
+        self._blocks["stiffness_n_per_m"].append(np.asarray(stiffness_n_per_m, dtype=np.float32))
+
+    @property
+    def ticks(self) -> int:
+        """Physics ticks logged so far."""
+        return sum(len(b) for b in self._blocks["wrench_n"])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The log as arrays of shape (ticks, 6) / (ticks, 3), float32."""
+        return {
+            k: np.concatenate(v) if v else np.zeros((0, 6 if k == "wrench_n" else 3), np.float32)
+            for k, v in self._blocks.items()
+        }
+
+
+class FrameSink(Protocol):
+    """Where ``run_episode`` sends both camera images of every env step (``evaluation/video.py``'s
+    ``EpisodeVideo``): with the step's time, wrench, applied K and phase, for an overlay."""
+
+    def add_frame(
+        self,
+        images: dict[str, np.ndarray],
+        time_s: float,
+        wrench_n: np.ndarray,
+        stiffness_n_per_m: np.ndarray,
+        phase: str,
+        hold: bool,
+    ) -> None: ...
+
+
+@dataclass
+class EpisodeRecording:
+    """What an episode keeps beyond its record and env-rate trace; none of it changes the episode.
+
+    ``tick_log``: keep the physics-rate samples (``TickLog``); ``run_episode`` puts its arrays in
+    ``ticks``. ``video``: gets both camera images after every ``video_every_steps``-th env step
+    (the env must render; rendering both cameras is what a video costs).
+    """
+
+    tick_log: bool = False
+    video: FrameSink | None = None
+    video_every_steps: int = 1
+    ticks: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.video_every_steps < 1:
+            raise ValueError(f"video_every_steps must be >= 1, got {self.video_every_steps}")
 
 
 class EpisodeStepper:
@@ -171,6 +296,9 @@ class EpisodeStepper:
         self.decisive = self.physics_monitor if cfg.violation_rate == "physics" else self.env_monitor
         self.adaptor: Adaptor | None = None
         self.steps = 0
+        # the last tick's commanded joint torques [Nm] (TORQUE_SOURCES); None: not exposed
+        self.last_torque_nm: np.ndarray | None = None
+        self.tick_log: TickLog | None = None  # set: every physics tick of the steps that follow is logged
 
     def coach_input(self) -> CoachInput:
         """What the coach sees now (images only for a coach request that is due)."""
@@ -199,6 +327,7 @@ class EpisodeStepper:
         self.physics_monitor.reset()
         self.steps = 0
         self.adaptor = None
+        self.last_torque_nm = None
         if self.stage == Stage.ADAPTOR:
             adaptor_cfg = cfg.adaptor.for_task(self.task)
             if not cfg.realtime:  # the sim is paused between env steps: offline coaches run in lockstep
@@ -208,24 +337,41 @@ class EpisodeStepper:
 
     def step(self, action: np.ndarray) -> RobotState:
         """Execute one action row (7,) for one env step; returns the robot state after it."""
-        env, adaptor = self.env, self.adaptor
+        env, adaptor, log = self.env, self.adaptor, self.tick_log
         if adaptor is None:
-            self.physics_monitor.update_many(env.step_baseline(action))
+            wrenches = env.step_baseline(action)
+            self.physics_monitor.update_many(wrenches)
+            self.last_torque_nm = _baseline_torque_nm(env)
+            if log is not None:  # fixed gains: alpha 1, K the baseline's (NaN where it has none)
+                n = len(wrenches)
+                gains = env.baseline_gains
+                k = np.nan if gains is None else gains.stiffness_n_per_m
+                log.add_block(wrenches, np.ones((n, 3)), np.full((n, 3), k))
         else:
             s = env.robot_state()
             adaptor.on_env_step(s.time_s, self.coach_input)
             adaptor.set_action(s, action)
             phys_mon = self.physics_monitor
-            for _ in range(self.task.ticks_per_step):
+            n = self.task.ticks_per_step
+            if log is not None:
+                w_log, a_log, k_log = np.empty((n, 6)), np.empty((n, 3)), np.empty((n, 3))
+            tau = None
+            for i in range(n):
                 s = env.robot_state()
                 phys_mon.update(s.wrench_base_n)
                 # the wrist proximity sensor, read when the approach limiter asks (inf: none)
                 dirs = adaptor.proximity_directions(s)
                 if dirs is not None:
                     adaptor.set_proximity(env.proximity_m(dirs), dirs, s.time_s)
-                env.apply(adaptor.tick(s), adaptor.gripper)
+                tau = adaptor.tick(s)
+                if log is not None:  # the sample the 1 kHz monitor judged, and the gains it produced
+                    w_log[i], a_log[i], k_log[i] = s.wrench_base_n, adaptor.alpha, adaptor.k_final
+                env.apply(tau, adaptor.gripper)
                 env.tick()
             env.end_step()
+            self.last_torque_nm = None if tau is None else np.array(tau, dtype=np.float64)
+            if log is not None:
+                log.add_block(w_log, a_log, k_log)
         self.steps += 1
         s = env.robot_state()
         self.env_monitor.update(s.wrench_base_n)
@@ -255,13 +401,20 @@ def run_episode(
     seed: int,
     coach: Coach | None = None,
     config: ProtocolConfig | None = None,
+    recording: EpisodeRecording | None = None,
 ) -> tuple[dict, dict, dict]:
     """Run one episode. Returns (record, trace, frames).
 
     ``record`` is the per-episode results row; ``trace`` holds env-rate time series (see
-    ``_trace_buffers``); ``frames`` the camera images kept every ``frame_every_steps`` steps.
+    ``_trace_buffers``) and ``episode_config_json`` (``episode_config``: what recomputes its
+    verdicts and gains); ``frames`` the camera images kept every ``frame_every_steps`` steps.
+    ``recording``: the tick log and the video frames, when asked (``EpisodeRecording``).
     """
     ep = EpisodeStepper(env, stage, coach, config)
+    video = recording.video if recording is not None else None
+    video_every = recording.video_every_steps if recording is not None else 1
+    if recording is not None and recording.tick_log:
+        ep.tick_log = TickLog()
     cfg, task, max_steps = ep.config, ep.task, ep.max_steps
     hold_steps_max = round(cfg.hold_on_error_s * task.control_hz)
     trace = _trace_buffers(max_steps + hold_steps_max)
@@ -288,6 +441,30 @@ def run_episode(
     def observe() -> Any:
         return env.observe(images=needs_images)
 
+    def keep_images(i: int, s: RobotState, frames_too: bool = True) -> None:
+        """Camera images after env step ``i``: for frames.npz every ``frame_every_steps`` steps
+        (``frames_too``), and for the video every step (rendered once when both want them)."""
+        for_frames = frames_too and bool(cfg.frame_every_steps) and i % cfg.frame_every_steps == 0
+        for_video = video is not None and i % video_every == 0
+        if not (for_frames or for_video):
+            return
+        imgs = env.render()
+        if not imgs:
+            return
+        if for_frames:
+            frames["time_s"].append(s.time_s)
+            frames["wrist"].append(imgs["wrist"])
+            frames["overview"].append(imgs["overview"])
+        if for_video:
+            video.add_frame(
+                imgs,
+                s.time_s,
+                trace["wrench_n"][i],
+                trace["stiffness_n_per_m"][i],
+                str(trace["phase"][i]),
+                bool(trace["hold"][i]),
+            )
+
     try:
         executor.start(seed)  # policy.reset(seed); a server that is not up ends the episode as error
         pace_t0 = time.perf_counter()
@@ -305,13 +482,8 @@ def run_episode(
             s = ep.step(action)
             steps = step + 1
             last_action = action
-            _record_step(trace, step, s, action, adaptor, base_k)
-            if cfg.frame_every_steps and step % cfg.frame_every_steps == 0:
-                imgs = env.render()
-                if imgs:
-                    frames["time_s"].append(s.time_s)
-                    frames["wrist"].append(imgs["wrist"])
-                    frames["overview"].append(imgs["overview"])
+            _record_step(trace, step, s, action, adaptor, base_k, ep.last_torque_nm)
+            keep_images(step, s)
             ended = ep.verdict()
             if ended is not None:
                 outcome, reason = ended
@@ -328,8 +500,10 @@ def run_episode(
                             if lag > 0:
                                 time.sleep(lag)
                         s = ep.step(row)
-                        _record_step(trace, i, s, row, adaptor, base_k)
+                        _record_step(trace, i, s, row, adaptor, base_k, ep.last_torque_nm)
                         trace["hold"][i] = True
+                        if video is not None:  # frames.npz never held hold steps: video only
+                            keep_images(i, s, frames_too=False)
                         hold_steps += 1
                 except Exception as err:  # the policy's reason stays first; the hold's is added
                     hold_error = f"; the hold ended after {hold_steps} steps: {type(err).__name__}: {err}"
@@ -347,6 +521,10 @@ def run_episode(
 
     for key, val in trace.items():
         trace[key] = val[: steps + hold_steps]
+    if ep.tick_log is not None:
+        recording.ticks = ep.tick_log.arrays()
+    # a 0-d string: the trace file alone recomputes its verdicts and gains (readers skip it)
+    trace["episode_config_json"] = np.asarray(json.dumps(episode_config(ep, env)))
     record = {
         "task": task.task_id,
         "stage": stage,
@@ -386,6 +564,58 @@ def run_episode(
         record["controller_faults"] = {k: n for k, n in adaptor.controller.fault_counts.items() if n}
         record["stiffness_by_phase"] = stiffness_by_phase(trace)
     return record, trace, frames
+
+
+def episode_config(ep: EpisodeStepper, env: Env) -> dict[str, Any]:
+    """The effective configuration of one episode, as plain JSON data: the protocol config (its
+    force rule), the task's rates and impedance range, the baseline's fixed gains, the adaptor's
+    config after the task filled in its per-task values, and what ``joint_torque_nm`` holds."""
+    from compliantvla import tasks  # the registry imports the backends lazily
+
+    task, cfg = ep.task, ep.config
+    entry = tasks.TASKS.get(task.task_id)
+    backend = entry.backend if entry is not None else "unknown"
+    gains = env.baseline_gains
+    adaptor = ep.adaptor
+    protocol = dataclasses.asdict(cfg)
+    protocol.pop("adaptor")  # the effective one is below (results' meta.config holds the knobs)
+    return _plain(
+        {
+            "task": task.task_id,
+            "backend": backend,
+            "stage": ep.stage.value,
+            "control_hz": task.control_hz,
+            "physics_hz": task.physics_hz,
+            "ticks_per_step": task.ticks_per_step,
+            "impedance_range_n_per_m": [task.impedance_range.min_n_per_m, task.impedance_range.max_n_per_m],
+            "protocol": protocol,
+            "baseline_gains": None
+            if gains is None
+            else {
+                "stiffness_n_per_m": gains.stiffness_n_per_m,
+                "damping_ns_per_m": gains.damping_ns_per_m,
+            },
+            "adaptor": dataclasses.asdict(adaptor.config) if adaptor is not None else None,
+            "joint_torque_source": torque_source(backend, ep.stage.value),
+        }
+    )
+
+
+def _plain(value: Any) -> Any:
+    """JSON-safe: tuples to lists, enums to values, numpy to Python, non-finite floats to None."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, enum.Enum):
+        return _plain(value.value)
+    if isinstance(value, np.generic):
+        return _plain(value.item())
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    return value
 
 
 SERVED_NAME_KEYS = ("policy_name", "name", "model", "checkpoint")  # metadata keys naming the model

@@ -5,7 +5,8 @@ kept for all the episodes that process runs (``_EnvCache``: rebuilt only when th
 LIBERO takes ~5 s per build); ``env.reset(seed)`` sets the whole initial state, so the records do not
 depend on which process ran which episode (``tests/test_eval_workers.py``). Results come back as
 plain dicts; traces of every episode are written (via a rename: never half-written) to
-``out/traces/<task>_<stage>_<seed>.npz``.
+``out/traces/<task>_<stage>_<seed>.npz``; with ``tick_log`` the physics-rate log beside it
+(``<task>_<stage>_<seed>.ticks.npz``), with ``record`` "video" ``out/videos/<task>_<stage>_<seed>.mp4``.
 With a ``journal`` (``evaluation/journal.py``) each record is appended and fsync-ed the moment it
 is back, and the episodes the journal already holds are skipped (``eval --resume``).
 """
@@ -27,7 +28,7 @@ from compliantvla import tasks
 from compliantvla.coach.factory import CoachSpec, build_coach
 from compliantvla.envs.base import Env
 from compliantvla.evaluation.journal import EpisodeJournal, EpisodeKey
-from compliantvla.evaluation.protocol import ProtocolConfig, run_episode
+from compliantvla.evaluation.protocol import EpisodeRecording, ProtocolConfig, run_episode
 from compliantvla.formats import STAGES, Stage
 from compliantvla.policies.factory import PolicySpec, make_policy
 from compliantvla.tasks import task_ids
@@ -46,11 +47,18 @@ class EvalConfig:
     workers: int = 1
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     policy: PolicySpec = field(default_factory=PolicySpec)  # --policy ...: built in the worker
+    # what each episode keeps beyond its record and trace (never changes the episode): the
+    # physics-rate tick log (--tick-log) and RECORD_KINDS (--record video)
+    tick_log: bool = False
+    record: tuple[str, ...] = ()
+    video_every_steps: int = 1  # --video-every: a frame every k env steps (rendering is the cost)
 
     @property
     def seeds(self) -> list[int]:
         return list(range(self.seed, self.seed + self.episodes))
 
+
+RECORD_KINDS: tuple[str, ...] = ("video",)  # --record: an mp4 per episode (evaluation/video.py)
 
 # Each backend's task ids, from the one registry (compliantvla/tasks.py); kept for code that read them here.
 MANISKILL_TASK_IDS = task_ids("maniskill")
@@ -138,20 +146,36 @@ _WORKER_ENVS: _EnvCache | None = None  # the pool worker's own cache (set by _in
 
 def _needs_render(cfg: EvalConfig, stage: str) -> bool:
     coach_images = stage == Stage.ADAPTOR and _coach_needs_images(cfg.coach)
-    return cfg.protocol.frame_every_steps > 0 or coach_images or cfg.policy.needs_images
+    video = "video" in cfg.record  # rendering costs time: only when a video is asked for
+    return cfg.protocol.frame_every_steps > 0 or coach_images or cfg.policy.needs_images or video
 
 
 def _save_trace(path: Path, trace: dict) -> None:
     """Write a trace ``.npz`` via a temporary file and a rename: a kill mid-write never leaves a
     truncated trace behind a record the journal holds."""
+    save_npz(path, {k: np.asarray(v, dtype=str if k == "phase" else None) for k, v in trace.items()})
+
+
+def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
+    """A compressed ``.npz`` written via a temporary file, fsync and a rename (never half-written)."""
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
-        np.savez_compressed(
-            f, **{k: np.asarray(v, dtype=str if k == "phase" else None) for k, v in trace.items()}
-        )
+        np.savez_compressed(f, **arrays)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def tick_log_path(trace_path: str | os.PathLike) -> Path:
+    """Where the tick log of the trace at ``trace_path`` goes: ``X.npz`` -> ``X.ticks.npz`` beside it."""
+    p = Path(trace_path)
+    return p.with_name(f"{p.stem}.ticks.npz")
+
+
+def save_tick_log(path: str | os.PathLike, ticks: dict[str, np.ndarray], ticks_per_step: int) -> None:
+    """The physics-rate log (``protocol.TickLog``: float32 rows) and its ticks per env step."""
+    save_npz(path, {**ticks, "ticks_per_step": np.asarray(ticks_per_step)})
 
 
 def _run_one(
@@ -162,14 +186,36 @@ def _run_one(
     env = envs.get(task, _needs_render(cfg, stage))
     policy = make_policy(cfg.policy, task, cfg.severity, env)
     coach = make_coach(cfg.coach, task, seed) if stage == Stage.ADAPTOR else None
+    name = f"{task}_{stage}_{seed}"
+    recording = EpisodeRecording(
+        tick_log=cfg.tick_log and bool(trace_dir), video_every_steps=cfg.video_every_steps
+    )
+    if trace_dir and "video" in cfg.record:
+        from compliantvla.evaluation.video import EpisodeVideo
+
+        recording.video = EpisodeVideo(
+            Path(trace_dir).parent / "videos" / f"{name}.mp4",
+            fps=env.task.control_hz / cfg.video_every_steps,  # video time = episode time
+            force_limit_n=cfg.protocol.force_limit_n,
+            title=f"{task} {stage} seed {seed}",
+        )
     try:
-        record, trace, _ = run_episode(env, policy, stage, seed, coach, cfg.protocol)
+        record, trace, _ = run_episode(env, policy, stage, seed, coach, cfg.protocol, recording)
+    except BaseException:
+        if recording.video is not None:
+            recording.video.abort()
+        raise
     finally:
         if hasattr(policy, "close"):
             policy.close()  # network clients: one connection per episode
+    if recording.video is not None:
+        recording.video.close()
     record["severity"] = cfg.severity
     if trace_dir:
-        _save_trace(Path(trace_dir) / f"{task}_{stage}_{seed}.npz", trace)
+        trace_path = Path(trace_dir) / f"{name}.npz"
+        _save_trace(trace_path, trace)
+        if recording.tick_log:
+            save_tick_log(tick_log_path(trace_path), recording.ticks, env.task.ticks_per_step)
     return record
 
 
