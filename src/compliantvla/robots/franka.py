@@ -25,11 +25,11 @@ libfranka reuses the last torque for a missed cycle and aborts after 20 missed c
 it also stops on a torque step larger than its rate limit. The loop reports per episode the
 tick period (robot time and wall time) p50/p99/max and the missed cycles, and in sim mode (a
 loopback address: the protocol simulator does not enforce the robot's reflexes) emulates the
-missed-cycle rule, the torque-rate and the torque-range reflexes, so passing in sim predicts
-passing on the robot. On every address the loop itself applies the final saturation and rate
-limit (libfranka's ``limitRate``), counting the ticks where it had to, and stops the motion when
-the TCP leaves the workspace box, moves faster than the maximum EE speed or a joint comes within
-the margin of its limit.
+missed-cycle rule, so passing in sim predicts passing on the robot. The torque-rate and
+torque-range reflexes cannot trip on either: on every address the loop itself applies the final
+saturation and rate limit (libfranka's ``limitRate``), counting the ticks where it had to, and
+stops the motion when the TCP leaves the workspace box, moves faster than the maximum EE speed
+or a joint comes within the margin of its limit.
 
 The wrench: ``O_F_ext_hat_K`` on a robot (``RobotWrench``), or the simulator's simulated F/T
 sensor in hardware-in-the-loop runs (``HilWrench``, ``robots/hil.py``): franky-sim reports
@@ -144,8 +144,9 @@ class FrankaSafetyConfig:
                 f"  max EE speed: {self.max_ee_speed_m_per_s:g} m/s",
                 f"  torque limit [Nm]: {f(self.torque_limit_nm)}, "
                 f"rate {self.torque_rate_limit_nm_per_tick:g} Nm/ms",
-                f"  emulated reflexes (missed cycles >= {LIBFRANKA_MAX_MISSED_IN_A_ROW} in a row, "
-                f"torque rate, torque range): {'on' if emulate else 'off (the robot has its own)'}",
+                f"  emulated reflexes (missed cycles >= {LIBFRANKA_MAX_MISSED_IN_A_ROW} in a row): "
+                f"{'on' if emulate else 'off (the robot has its own)'}; torque rate and range: the "
+                "final limiter, always",
             ]
         )
 
@@ -553,6 +554,7 @@ class ControlLoop(threading.Thread):
         self._tau_prev = np.zeros(7)
         self._tau = np.zeros(7)
         self._dtau = np.zeros(7)
+        self._speed = 0.0  # TCP speed [m/s] of the last checked tick (_check)
         self._v = np.zeros(3)
 
     # env side
@@ -594,7 +596,7 @@ class ControlLoop(threading.Thread):
         if law.name not in ("hold", "home") and (np.any(p < self._box_lo) or np.any(p > self._box_hi)):
             return f"safety stop: TCP at ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m left the workspace box"
         np.dot(s.jac_base[:3], s.dq_rad_per_s, out=self._v)
-        speed = math.sqrt(float(self._v @ self._v))
+        self._speed = speed = math.sqrt(float(self._v @ self._v))
         if speed > self.safety.max_ee_speed_m_per_s:
             return f"safety stop: TCP speed {speed:.2f} m/s above {self.safety.max_ee_speed_m_per_s:g} m/s"
         if not np.all(np.isfinite(tau_law)):
@@ -644,14 +646,11 @@ class ControlLoop(threading.Thread):
                     np.clip(dtau, -self._rate, self._rate, out=dtau)
                     np.add(self._tau_prev, dtau, out=tau)
                     np.clip(tau, -self._tau_lim, self._tau_lim, out=tau)
-                    if np.any(np.abs(tau - tau_law) > 1e-9):
+                    # the limiter acted (a torque step the robot's discontinuity / range reflexes
+                    # would reject never reaches writeOnce: it is clipped here, in both modes)
+                    np.subtract(tau, tau_law, out=dtau)
+                    if np.abs(dtau, out=dtau).max() > 1e-9:
                         self.rate_limited_ticks += 1
-                    if self.emulate:  # what the robot would reject (cannot trip after the limiter
-                        # unless it is broken; kept so a change to it cannot pass unnoticed)
-                        if np.any(np.abs(tau - self._tau_prev) > self._rate + 1e-9):
-                            stop_reason = "controller_torque_discontinuity (emulated)"
-                        elif np.any(np.abs(tau) > self._tau_lim + 1e-9):
-                            stop_reason = "tau_j_range_violation (emulated)"
                 else:
                     tau[:] = self._tau_prev  # stop on the last torque sent (no jump)
                 finish = stop_reason is not None or self._stop_requested
@@ -679,7 +678,7 @@ class ControlLoop(threading.Thread):
                 scr[F["ee_pos_m"]] = s.tcp_pos_base_m
                 scr[F["target_pos_m"]] = law.target
                 scr[F["alpha"]] = law.alpha
-                scr[F["ee_speed_m_per_s"]] = math.sqrt(float(self._v @ self._v))
+                scr[F["ee_speed_m_per_s"]] = self._speed  # computed by _check this tick
                 ring.push()
                 t_prev = t_read
                 self.ticks += 1
