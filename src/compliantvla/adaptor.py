@@ -213,6 +213,11 @@ class Adaptor:
         self._brake_wrench = np.zeros(6)
         self._guarded_target = np.zeros(3)
         self._soft_threshold_n = cfg.soft_threshold_n  # resolved once, not per tick
+        # the orientation gains follow the wrist's inertia (rotation_scale), relative to I_ref
+        self._rot_by_inertia = cfg.rotation_scale == "inertia" and cfg.reference_mass_kg is not None
+        self._ref_inertia_kg_m2 = (
+            cfg.orientation_ratio * cfg.reference_mass_kg if cfg.reference_mass_kg is not None else None
+        )
         self._target_twist = np.zeros(6)
         self.m_eff = np.ones(6)
         self.in_contact = False
@@ -390,16 +395,14 @@ class Adaptor:
         g.stiffness_n_per_m = k_prop
         g.damping_ns_per_m = imp.critical_damping(k_prop, mass, cfg.zeta)
         rot_max = cfg.limits.rot_stiffness_max_nm_per_rad
-        by_inertia = cfg.rotation_scale == "inertia" and cfg.reference_mass_kg is not None
+        by_inertia = self._rot_by_inertia
         if by_inertia:
             # K_o from the unscaled K, scaled by the wrist's own inertia (out of contact)
             k_o = imp.orientation_stiffness(
                 k_prop if scale is None else k_prop / scale, cfg.orientation_ratio
             )
             rot_scale = imp.bandwidth_scale(
-                m_eff[3:],
-                None if ref_mass is None else cfg.orientation_ratio * ref_mass,
-                cfg.max_rotation_scale,
+                m_eff[3:], None if ref_mass is None else self._ref_inertia_kg_m2, cfg.max_rotation_scale
             )
             if rot_scale is not None:
                 k_o = k_o * rot_scale
