@@ -54,6 +54,7 @@ __all__ = [
     "STAGES",
     "EpisodeRecording",
     "EpisodeStepper",
+    "FrameInfo",
     "FrameSink",
     "ProtocolConfig",
     "TickLog",
@@ -232,19 +233,22 @@ class TickLog:
         }
 
 
+@dataclass(frozen=True)
+class FrameInfo:
+    """What a video frame's overlay shows of its env step."""
+
+    time_s: float
+    wrench_n: np.ndarray  # (6,) [N, Nm]
+    stiffness_n_per_m: np.ndarray  # (3,) applied K
+    phase: str
+    hold: bool  # a zero-motion step after the policy was lost
+
+
 class FrameSink(Protocol):
     """Where ``run_episode`` sends both camera images of every env step (``evaluation/video.py``'s
-    ``EpisodeVideo``): with the step's time, wrench, applied K and phase, for an overlay."""
+    ``EpisodeVideo``), with the step's ``FrameInfo`` for an overlay."""
 
-    def add_frame(
-        self,
-        images: dict[str, np.ndarray],
-        time_s: float,
-        wrench_n: np.ndarray,
-        stiffness_n_per_m: np.ndarray,
-        phase: str,
-        hold: bool,
-    ) -> None: ...
+    def add_frame(self, images: dict[str, np.ndarray], info: FrameInfo) -> None: ...
 
 
 @dataclass
@@ -456,14 +460,14 @@ def run_episode(
             frames["wrist"].append(imgs["wrist"])
             frames["overview"].append(imgs["overview"])
         if for_video:
-            video.add_frame(
-                imgs,
+            info = FrameInfo(
                 s.time_s,
                 trace["wrench_n"][i],
                 trace["stiffness_n_per_m"][i],
                 str(trace["phase"][i]),
                 bool(trace["hold"][i]),
             )
+            video.add_frame(imgs, info)
 
     try:
         executor.start(seed)  # policy.reset(seed); a server that is not up ends the episode as error

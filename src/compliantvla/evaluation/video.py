@@ -17,8 +17,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from compliantvla.evaluation.protocol import FrameInfo
 
 __all__ = ["BAND_HEIGHT_PX", "EpisodeVideo", "VideoUnavailableError", "require_cv2"]
 
@@ -66,17 +70,9 @@ class EpisodeVideo:
         self._writer = None
         self._size: tuple[int, int] | None = None  # (width, height) of the first frame
 
-    def add_frame(
-        self,
-        images: dict[str, np.ndarray],
-        time_s: float,
-        wrench_n: np.ndarray,
-        stiffness_n_per_m: np.ndarray,
-        phase: str,
-        hold: bool,
-    ) -> None:
+    def add_frame(self, images: dict[str, np.ndarray], info: FrameInfo) -> None:
         """Append one frame: ``images`` holds RGB uint8 ``wrist`` and ``overview`` (same height)."""
-        frame = self.compose(images, time_s, wrench_n, stiffness_n_per_m, phase, hold)
+        frame = self.compose(images, info)
         if self._writer is None:
             self._size = (frame.shape[1], frame.shape[0])
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -88,15 +84,7 @@ class EpisodeVideo:
         self._writer.write(frame)
         self.frames += 1
 
-    def compose(
-        self,
-        images: dict[str, np.ndarray],
-        time_s: float,
-        wrench_n: np.ndarray,
-        stiffness_n_per_m: np.ndarray,
-        phase: str,
-        hold: bool,
-    ) -> np.ndarray:
+    def compose(self, images: dict[str, np.ndarray], info: FrameInfo) -> np.ndarray:
         """One BGR frame: the cameras side by side over the overlay band (even width and height,
         as the encoder wants)."""
         cv2 = self.cv2
@@ -110,10 +98,11 @@ class EpisodeVideo:
         w = top.shape[1]
         band = np.empty((BAND_HEIGHT_PX, w, 3), np.uint8)
         band[:] = _BG
-        f = np.asarray(wrench_n, dtype=np.float64)[:3]
+        time_s, phase, hold = info.time_s, info.phase, info.hold
+        f = np.asarray(info.wrench_n, dtype=np.float64)[:3]
         f_axis = float(np.max(np.abs(f))) if np.all(np.isfinite(f)) else float("nan")
         f_norm = float(np.linalg.norm(f))
-        k = np.asarray(stiffness_n_per_m, dtype=np.float64)
+        k = np.asarray(info.stiffness_n_per_m, dtype=np.float64)
         font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.42
         line1 = f"{self.title}  t {time_s:5.2f} s  {phase or '-'}{'  HOLD' if hold else ''}"
         k_text = "/".join(f"{v:.0f}" for v in k)
