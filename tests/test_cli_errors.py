@@ -13,16 +13,15 @@ prints both force verdicts next to the outcome.
 from __future__ import annotations
 
 import json
-import os
 import re
 import shlex
 import socket
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from cli_run import run_cli
 from fake_openai_server import Reply, script_to_json, server_process
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,15 +34,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _cli(*args: str, env: dict[str, str] | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "compliantvla.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=ROOT,
-        env={**os.environ, **(env or {})},
-    )
+_cli = run_cli
 
 
 def _truncate(path: Path) -> None:

@@ -21,6 +21,7 @@ import pytest
 
 pytest.importorskip("mujoco")
 
+from cli_run import run_cli
 from compliantvla.evaluation.plots import load_trace, plot_trace
 from compliantvla.evaluation.protocol import ProtocolConfig
 from compliantvla.evaluation.runner import EvalConfig, run_eval, tick_log_path
@@ -131,15 +132,8 @@ def test_trace_holds_actions_joints_torques(recorded: tuple[Path, dict], stage: 
 
 
 def _run_cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    return subprocess.run(
-        [sys.executable, "-m", "compliantvla.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=ROOT,
-        env=env,
-    )
+    env = {"OPENBLAS_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return run_cli(*args, env=env, timeout=timeout)
 
 
 def test_run_record_video_and_tick_log(tmp_path: Path) -> None:
