@@ -291,6 +291,115 @@ def test_hil_r1_push_scene_feeds_the_policy_and_the_judge(robot_sim_r1, tmp_path
     assert r.returncode == 2 and f"the robot-sim on {robot_sim_r1} serves R1, not R2" in r.stderr
 
 
+@hil_only
+def test_hil_episode_with_simulated_cameras_feeds_policy_and_coach(robot_sim, tmp_path):
+    """The adaptor episode with both cameras on (``--wrist-camera sim --overview-camera sim``:
+    robot-sim renders, a camera thread per camera in the client), a policy that asks for images
+    (``tests/camera_probe_policy.py``) and the VLM coach against the local fake OpenAI server (in a
+    thread of this process): the missed-cycle budget still holds, and both received real,
+    non-blank pictures of the scene that change as the arm moves."""
+    import base64
+
+    import cv2
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from fake_openai_server import FakeServerState, Reply, start_server
+
+    server = start_server(
+        FakeServerState(
+            default={
+                "phase": Reply(json.dumps({"phase": "Free_motion", "reason": "scripted"})),
+                "impedance": Reply(json.dumps({"K": [800.0, 900.0, 700.0], "reason": "scripted"})),
+            }
+        )
+    )
+    probe = tmp_path / "probe.npz"
+    out = tmp_path / "cams"
+    try:
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "compliantvla.cli",
+                "run",
+                *("--robot", "franka", "--robot-ip", robot_sim, "--task", "R2", "--stage", "adaptor"),
+                *("--seed", "0", "--protocol.max-env-steps", str(HIL_STEPS), "--out", str(out)),
+                *("--wrist-camera", "sim", "--overview-camera", "sim"),
+                *("--policy", "camera_probe_policy:make"),
+                *("--coach", "openai", "--coach-base-url", server.url, "--coach-model", "fake-vlm"),
+                *("--coach-api-key-env", "COMPLIANTVLA_TEST_NO_KEY", "--coach-timeout", "2.0"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env={**_env(), "PYTHONPATH": str(Path(__file__).parent), "CVLA_IMAGE_PROBE": str(probe)},
+        )
+        requests = list(server.state.requests)
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert r.returncode == 0, r.stdout + r.stderr
+    record = json.loads((out / "episode.json").read_text())["episode"]
+    samples = np.load(out / "samples.npz")["samples"]
+    _check_common(record, samples, r.stdout, "adaptor")  # missed cycles within the budget, too
+    # the cameras delivered all episode, and what was read was fresh
+    for name in ("wrist", "overview"):
+        cam = record["cameras"][name]
+        assert cam["error"] is None and cam["frames"] >= 5 and cam["rate_hz"] > 2.0, cam
+        assert cam["reads"] >= HIL_STEPS and cam["age_ms"]["p50"] < 500.0, cam
+        assert f"{name} camera sim ({robot_sim}):" in r.stdout
+    # the policy got both pictures at every chunk: 224x224 RGB, not blank, not one another, moving
+    got = np.load(probe)
+    assert len(got["step"]) >= HIL_STEPS // 5
+    for name in ("wrist", "overview"):
+        imgs = got[name]
+        assert imgs.shape[1:] == (224, 224, 3) and imgs.dtype == np.uint8
+        assert all(float(img.std()) > 10.0 for img in imgs), name  # structure, not a flat fill
+        assert np.abs(imgs[-1].astype(int) - imgs[0].astype(int)).mean() > 1.0, name  # the arm moved
+    assert np.abs(got["wrist"][0].astype(int) - got["overview"][0].astype(int)).mean() > 10.0
+    # the coach sent two real pictures with its requests
+    assert record["coach_stats"]["replies"] >= 1
+    sent = [
+        part["image_url"]["url"]
+        for req in requests
+        for part in req["body"]["messages"][0]["content"]
+        if isinstance(part, dict) and part.get("type") == "image_url"
+    ]
+    assert len(sent) >= 2
+    for url in sent:
+        jpeg = np.frombuffer(base64.b64decode(url.split(",", 1)[1]), np.uint8)
+        img = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)
+        assert img.shape == (224, 224, 3) and float(img.std()) > 10.0
+
+
+@hil_only
+def test_hil_camera_that_stops_ends_the_episode_in_one_line(robot_sim, tmp_path):
+    """A wrist camera whose source ends mid-episode (a 1 s video file): the episode ends as
+    ``error`` with the camera's one-line reason, exit 1, no traceback, no hang; the loop kept its
+    budget until then."""
+    import cv2
+
+    clip = tmp_path / "short.avi"
+    writer = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (320, 240))
+    for i in range(30):
+        writer.write(np.full((240, 320, 3), 4 * i, np.uint8))
+    writer.release()
+    out = tmp_path / "drop"
+    r = _cli(
+        *("run", "--robot", "franka", "--robot-ip", robot_sim, "--task", "R2", "--stage", "adaptor"),
+        *("--protocol.max-env-steps", "100", "--out", str(out)),
+        *("--wrist-camera", f"opencv:{clip}", "--overview-camera", "sim"),
+    )
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+    assert f"camera: wrist camera: opencv:{clip}: the stream ended after 30 frames" in r.stderr
+    record = json.loads((out / "episode.json").read_text())["episode"]
+    assert record["outcome"] == "error" and 0 < record["steps"] < 100
+    assert record["cameras"]["wrist"]["frames"] == 30 and record["cameras"]["overview"]["error"] is None
+    stats = record["tick_stats"]
+    assert stats["missed_cycles"] <= MISSED_BUDGET_FRACTION * stats["samples"]
+
+
 # --- without a simulator ---------------------------------------------------------------------------
 
 

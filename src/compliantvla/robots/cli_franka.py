@@ -45,6 +45,20 @@ def add_robot_run_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="after a robot stop, run libfranka's automatic_error_recovery before exiting",
     )
+    camera_help = (
+        "none | sim (robot-sim renders it) | realsense[:SERIAL|:FILE.db3] | opencv:INDEX|PATH, optionally "
+        "@HZ; its own thread, 224x224 RGB (docs/franka.md)"
+    )
+    p.add_argument("--wrist-camera", default="none", metavar="SPEC", help=f"the wrist camera: {camera_help}")
+    p.add_argument(
+        "--overview-camera", default="none", metavar="SPEC", help="the overview camera (same specs)"
+    )
+    p.add_argument(
+        "--camera-fit",
+        default="crop",
+        choices=["crop", "pad"],
+        help="to 224x224: crop the centred square (default) or pad the whole picture with black bars",
+    )
 
 
 def add_robot_sim_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -140,6 +154,20 @@ def cmd_run_franka(
     args.task = tasks[0]
     cfgs = configs(args)
     out = out_dir(args.out)
+    from compliantvla.robots.cameras import parse_camera_spec
+
+    specs = {"wrist": args.wrist_camera, "overview": args.overview_camera}
+    for name, spec in specs.items():  # a malformed spec or a missing library: one line, before connecting
+        cam = parse_camera_spec(name, spec, args.robot_ip)
+        if cam is not None:
+            cam.check_available()
+    coach_images = args.stage == Stage.ADAPTOR and cfgs.coach.needs_images
+    if (cfgs.policy.needs_images or coach_images) and "none" in (s.strip().lower() for s in specs.values()):
+        who = "--policy " + cfgs.policy.kind if cfgs.policy.needs_images else "--coach " + cfgs.coach.kind
+        raise UserError(
+            f"{who} needs camera images: pass --wrist-camera and --overview-camera (sim for a robot-sim; "
+            "realsense, opencv:INDEX on a robot)"
+        )
     coach = make_coach(cfgs.coach, args.task, args.seed) if args.stage == Stage.ADAPTOR else None
     policy = make_policy(cfgs.policy, args.task, args.severity[0], None)
     env_cfg = FrankaEnvConfig(
@@ -147,6 +175,9 @@ def cmd_run_franka(
         task_id=args.task,
         safety=load_safety(args.robot_safety),
         confirm_user_stop=args.confirm_user_stop,
+        wrist_camera=args.wrist_camera,
+        overview_camera=args.overview_camera,
+        camera_fit=args.camera_fit,
     )
     try:
         env = FrankaEnv(env_cfg)
@@ -185,6 +216,16 @@ def cmd_run_franka(
             f"{ts['missed_cycles']} (at most {ts['max_missed_in_a_row']} in a row); limiter acted on "
             f"{record['rate_limited_ticks']} ticks"
         )
+    for name, cam in record.get("cameras", {}).items():
+        age = cam.get("age_ms", {})
+        p50, p99, top = (age.get(k, float("nan")) for k in ("p50", "p99", "max"))
+        rate = f"{cam['rate_hz']:.1f} Hz" if cam.get("rate_hz") else "no rate"
+        failed = f"; {cam['error']}" if cam.get("error") else ""
+        print(
+            f"{name} camera {cam['source']}: {cam['frames']} frames, {rate}; frame age at reads "
+            f"p50/p99/max {p50:.0f}/{p99:.0f}/{top:.0f} ms, {cam['stale_reads']} of {cam['reads']} "
+            f"reads stale{failed}"
+        )
     print(
         f"{args.task} {args.stage} seed {args.seed} on franka {args.robot_ip}: {record['outcome']} "
         f"{record['reason']} steps {record['steps']}; peak |F| {max(record['peak_force_n']):.1f} N (env), "
@@ -197,4 +238,6 @@ def cmd_run_franka(
             else "; once the cause is cleared, --auto-recover runs libfranka's automatic_error_recovery"
         )
         raise UserError(f"{record['reason']}{hint}", 1)
+    if record["outcome"] == "error" and record["reason"].startswith("camera:"):
+        raise UserError(record["reason"], 1)  # a camera stopped delivering: the arm held its pose
     return 1 if record["outcome"] == "error" else 0

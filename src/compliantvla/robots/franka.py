@@ -54,6 +54,7 @@ import numpy as np
 from compliantvla.controller import FRANKA_TORQUE_LIMIT_NM, Gains, ImpedanceController
 from compliantvla.formats import Observation, RobotState, TaskSpec, row_to_target
 from compliantvla.robots import hil
+from compliantvla.robots.cameras import Camera, FrameAgeLog, open_cameras
 from compliantvla.rotations import mat_to_rotvec
 
 CYCLE_S = 0.001  # libfranka's control period
@@ -800,6 +801,11 @@ class FrankaEnvConfig:
     home_timeout_s: float = 30.0  # wall seconds the move to the start may take
     step_timeout_s: float = 5.0  # wall seconds an env step may take before the loop counts as stalled
     gripper: bool = True  # drive the Franka Hand from the gripper channel (False: an arm without one)
+    # cameras (robots/cameras.py parse_camera_spec): none | sim | realsense[:SERIAL|:FILE.db3] |
+    # opencv:INDEX|PATH, each optionally @HZ; each runs in its own thread, render() reads the latest
+    wrist_camera: str = "none"
+    overview_camera: str = "none"
+    camera_fit: str = "crop"  # crop (centred square) or pad (black bars) to 224x224
 
 
 def _task_spec(task_id: str) -> TaskSpec:
@@ -875,6 +881,11 @@ class FrankaEnv:
             list(s.collision_upper_force_n),
         )
         self.model = self.robot.load_model()
+        # the camera threads start before the loop (a missing camera fails before any motion)
+        self.cameras: dict[str, Camera] = open_cameras(
+            {"wrist": cfg.wrist_camera, "overview": cfg.overview_camera}, cfg.robot_ip, cfg.camera_fit
+        )
+        self._frame_ages = {name: FrameAgeLog() for name in self.cameras}
         self.hand = FrankaHand(cfg.robot_ip) if cfg.gripper else None
         self.ring = SampleRing()
         self.recorder = Recorder(self.ring)
@@ -997,6 +1008,10 @@ class FrankaEnv:
                 raise FrankaError(f"the arm did not reach its start pose within {cfg.home_timeout_s:g} s")
             time.sleep(0.002)
         self._wait_ticks(round(cfg.settle_s / CYCLE_S))
+        for cam in self.cameras.values():  # every camera delivers before the episode starts
+            cam.wait_first_frame()
+        for ages in self._frame_ages.values():
+            ages.reset()
         if ch is not None:
             self._wait_channel(hil.START_ACK, ch.request_start())
         loop.t0_s = loop.t0_s + self.robot_state().time_s  # the episode clock starts now
@@ -1081,7 +1096,7 @@ class FrankaEnv:
             instruction=self.task.instruction,
             gripper_opening_m=float(fingers.sum()),
             state=np.concatenate([s.tcp_pos_base_m, mat_to_rotvec(s.tcp_rot_base), fingers]),
-            images={},
+            images=self.render() if images else {},
             privileged=self.privileged(),
         )
 
@@ -1111,7 +1126,31 @@ class FrankaEnv:
         }
 
     def render(self) -> dict[str, np.ndarray]:
-        return {}  # cameras are not part of this backend yet
+        """The latest ``wrist`` / ``overview`` frames (224x224 RGB uint8, upright) of the cameras
+        configured ({} without): references to published frames, never waiting for a camera. Each
+        read's frame age is recorded (``camera_stats``)."""
+        out: dict[str, np.ndarray] = {}
+        now = time.monotonic()
+        for name, cam in self.cameras.items():
+            frame = cam.latest()
+            if frame is not None:
+                out[name] = frame.image
+                self._frame_ages[name].add(now - frame.capture_monotonic_s, cam.stale_after_s)
+        return out
+
+    def camera_error(self) -> str | None:
+        """Why a camera stopped delivering (one line), or None while all deliver."""
+        for name, cam in self.cameras.items():
+            if cam.error is not None:
+                return f"{name} camera: {cam.error}"
+        return None
+
+    def camera_stats(self) -> dict[str, Any]:
+        """Per camera: its source, frames, measured rate, capture intervals, and the frame ages
+        read this episode (p50/p99/max, stale reads)."""
+        return {
+            name: {**cam.stats(), **self._frame_ages[name].summary()} for name, cam in self.cameras.items()
+        }
 
     def success(self) -> bool:
         """HIL: the simulator's judge (R1: the box within 2 cm of the target, upright; R2: >= 90 %
@@ -1159,11 +1198,18 @@ class FrankaEnv:
             loop.request_stop()
             loop.finished_event.wait(2.0)
         self.recorder.stop()
+        for cam in self.cameras.values():
+            cam.close()
         if self.hand is not None:
             self.hand.close()
         if self.channel is not None:
             self.channel.close()
             self.channel = None
+        # drop the connection now: the env and its loop may sit in a reference cycle that the
+        # (frozen) collector would free late, and a robot-sim serves one client at a time
+        if loop is not None:
+            loop.robot = loop.model = None
+        self.robot = self.model = None
         gc.unfreeze()
         if self._gc_was_enabled:
             gc.enable()
@@ -1219,6 +1265,11 @@ def run_robot_episode(
         phys_mon.update_many(block[:, SAMPLE_FIELDS["wrench_n"]][:, :3])
 
     adaptor = None
+    needs_images = bool(getattr(policy, "needs_images", False))
+    # the coach's images: taken on this side once per env step (references to the latest frames),
+    # so the loop thread, which builds the coach's input, never touches a camera
+    coach_images = stage == Stage.ADAPTOR and bool(getattr(coach, "needs_images", False))
+    frames: dict[str, dict[str, np.ndarray]] = {"latest": env.render() if coach_images else {}}
     if stage == Stage.ADAPTOR:
         adaptor = Adaptor(coach, task.impedance_range, cfg.adaptor.for_task(task))  # lockstep 0: real time
         gripper_state = {"closed": False}
@@ -1232,7 +1283,7 @@ def run_robot_episode(
                 gripper_closed=gripper_state["closed"],
                 commanded_motion_m=adaptor.commanded_motion_m.copy(),
                 impedance_range=task.impedance_range,
-                images={},
+                images=frames["latest"],
                 extra={"motion_axis_role": task.motion_axis_role, "task_id": task.task_id},
             )
 
@@ -1269,7 +1320,9 @@ def run_robot_episode(
         executor.start(seed)
         env.begin(law)
         for step in range(max_steps):
-            action = executor.next_action(lambda: env.observe())
+            action = executor.next_action(lambda: env.observe(images=needs_images))
+            if coach_images:
+                frames["latest"] = env.render()  # a reference swap the loop thread reads
             env.step_row(action)
             if adaptor is not None:
                 gripper_state["closed"] = bool(action[6] > 0)
@@ -1292,6 +1345,10 @@ def run_robot_episode(
                 reason = (
                     f"|F| > {cfg.force_limit_n:.0f} N for {cfg.consecutive_violations} consecutive samples"
                 )
+                break
+            camera_failed = env.camera_error()
+            if camera_failed:
+                outcome, reason = Outcome.ERROR, f"camera: {camera_failed}"
                 break
             if env.success():
                 outcome, reason = Outcome.SUCCESS, ""
@@ -1353,6 +1410,7 @@ def run_robot_episode(
         "emulated_reflexes": env.emulate,
         "safety": asdict(env.config.safety),
         "task_metrics": env.task_metrics(),
+        "cameras": env.camera_stats(),
         **chunk_stats,
     }
     if adaptor is not None:

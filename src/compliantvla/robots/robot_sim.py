@@ -8,7 +8,8 @@ Its stock ``franky-sim`` command has a robot and no scene; this one adds the tas
 (R1: the 3 kg box and the target; R2: the whiteboard and the eraser in the hand), and publishes
 what franky-sim does not report (its ``O_F_ext_hat_K`` is always zero): the wrist wrench from
 the scene's contacts and the task's judge, through the shared-memory side channel of
-``robots/hil.py``.
+``robots/hil.py``; and it renders the ``wrist`` and ``overview`` cameras a client asks for
+(``robots/sim_cameras.py``, read by ``cameras.SimCamera``).
 
 This module imports franky_sim and must run in its own process: a pylibfranka client in the
 simulator's process hangs in its constructor (checked for issue 14), and ``import franky`` and
@@ -29,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from compliantvla.robots import hil
+from compliantvla.robots import hil, sim_cameras
 
 # R2's geometry: envs/mujoco/r2_wipe.py (imported lazily there: that module builds MjSpec scenes)
 BOARD_HALF_M = np.array([0.2, 0.15, 0.005])
@@ -353,6 +354,9 @@ def serve(task_id: str, hostname: str = "127.0.0.1", seed: int = 0, realtime: fl
     """Run the simulator for ``task_id`` on ``hostname`` until SIGINT/SIGTERM; returns 0."""
     if task_id not in SIM_TASKS:
         raise ValueError(f"robot-sim has the scene of {', '.join(SIM_TASKS)}; got {task_id!r}")
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")  # the cameras render headless (before mujoco loads)
     import franky_sim
     from franky_sim.mujoco_simulator import MujocoSimulator
 
@@ -362,12 +366,15 @@ def serve(task_id: str, hostname: str = "127.0.0.1", seed: int = 0, realtime: fl
     signal.signal(signal.SIGTERM, _stop)
     channel = hil.HilChannel(hostname, create=True)
     scene: _HilScene = PushBoxHil(channel) if task_id == "R1" else WipeBoardHil(channel)
+    cameras = sim_cameras.SimCameraServer(hostname)  # renders only what a client asks for
     try:
         home = scene.draws(seed)[0]
         with MujocoSimulator(enable_visualization=False) as sim:
             sim.add_robot(initial_q=tuple(float(v) for v in home))
             scene.build(sim)
+            sim_cameras.add_cameras(sim)
             sim.register_post_step_callback(scene.after_step)
+            sim.register_post_step_callback(cameras.after_step)
             try:
                 server = franky_sim.SimulationServer(sim, hostname_candidates=[hostname])
                 server.init()
@@ -377,6 +384,8 @@ def serve(task_id: str, hostname: str = "127.0.0.1", seed: int = 0, realtime: fl
                 ) from err
             try:
                 scene.start(sim.model, sim.data, seed)
+                cameras.bind(sim.model, sim.data)
+                cameras.start()
                 channel.buf[hil.READY] = 1.0
                 print(
                     f"robot-sim: {task_id} (seed {seed}) serving the Franka protocol on {hostname}; "
@@ -388,9 +397,11 @@ def serve(task_id: str, hostname: str = "127.0.0.1", seed: int = 0, realtime: fl
                 except KeyboardInterrupt:
                     print("robot-sim: stopped", flush=True)
             finally:
+                cameras.stop()
                 server.cleanup()
     finally:
         channel.close()
+        cameras.block.close()
     return 0
 
 
