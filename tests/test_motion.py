@@ -306,6 +306,43 @@ def test_rotation_gains_follow_the_wrists_inertia(env):
     )
 
 
+def test_orientation_damping_ratio_comes_from_the_task(env):
+    """A task's ``orientation_zeta`` (ManiSkill: 2.5) sets D_o = 2 zeta sqrt(K_o I_o) where the gains
+    follow the wrist's inertia (capped at D dt / I = 0.5); an explicit config value wins; the
+    ManiSkill specs carry it with their reference mass; the MuJoCo tasks' do not."""
+    from compliantvla.envs.maniskill import MANISKILL_TASKS
+
+    for t in MANISKILL_TASKS.values():
+        assert (t.spec.reference_mass_kg, t.spec.orientation_zeta) == (3.5, 2.5)
+    assert env.task.orientation_zeta is None
+
+    env.reset(0)
+    s = env.robot_state()
+
+    def make_input():
+        return CoachInput(0.0, "x", np.zeros(6), np.zeros(3), False, np.zeros(3), ImpedanceRange(300, 1500))
+
+    task = replace(env.task, reference_mass_kg=0.05, orientation_zeta=2.5)
+    cfg = AdaptorConfig(energy_tank=False).for_task(task)
+    assert cfg.orientation_zeta == 2.5
+    assert AdaptorConfig(orientation_zeta=1.0).for_task(task).orientation_zeta == 1.0
+    damping = {}
+    for zeta_cfg in (cfg, replace(cfg, orientation_zeta=None)):
+        ad = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), zeta_cfg)
+        ad.reset(s, make_input)
+        ad.set_action(s, np.zeros(7))
+        ad.tick(s)
+        lam = np.diag(ad.controller.last_lambda)[3:]
+        k_o = ad.gains.rot_stiffness_nm_per_rad
+        zeta = 0.707 if zeta_cfg.orientation_zeta is None else 2.5
+        want = np.minimum(2 * zeta * np.sqrt(k_o * lam), 0.5 * lam / cfg.physics_period_s)
+        np.testing.assert_allclose(ad.gains.rot_damping_nms_per_rad, want, rtol=1e-3)
+        damping[zeta] = ad.gains.rot_damping_nms_per_rad.copy()
+    assert (damping[2.5] > damping[0.707]).any()
+    with pytest.raises(ValueError, match="orientation_zeta"):
+        AdaptorConfig(orientation_zeta=0.0)
+
+
 def test_eval_takes_the_papers_range_and_records_it(tmp_path):
     """`--impedance-range 800,1000 --motion-target` reaches the coach and the results' meta."""
     import json

@@ -76,6 +76,9 @@ class AdaptorConfig:
     gain_filter_per_tick: float = imp.FRANKA_GAIN_FILTER_PER_TICK
     zeta: float = imp.ZETA
     orientation_ratio: float = imp.ORIENTATION_RATIO
+    # D_o's damping ratio (on unit inertia, or on I_o where the gains follow the wrist's inertia);
+    # None: the task's (TaskSpec.orientation_zeta), else imp.ORIENTATION_ZETA (0.707)
+    orientation_zeta: float | None = None
     fixed_effective_mass_kg: float | None = None  # None: M_eff from Lambda
     limits: imp.GainLimits = field(default_factory=imp.GainLimits)
     energy_tank: bool = True
@@ -131,6 +134,8 @@ class AdaptorConfig:
             raise ValueError(f"max_rotation_scale must be >= 1, got {self.max_rotation_scale}")
         if self.max_stiffness_scale < 1.0:
             raise ValueError(f"max_stiffness_scale must be >= 1, got {self.max_stiffness_scale}")
+        if self.orientation_zeta is not None and not self.orientation_zeta > 0.0:
+            raise ValueError(f"orientation_zeta must be > 0, got {self.orientation_zeta}")
         if not self.force_limit_n > 0.0:
             raise ValueError(f"the force limit must be > 0 N, got {self.force_limit_n:g}")
         if not 0.0 <= self.soft_threshold_n < self.force_limit_n:
@@ -162,6 +167,9 @@ class AdaptorConfig:
             reference_mass_kg=task.reference_mass_kg
             if cfg.reference_mass_kg is None
             else cfg.reference_mass_kg,
+            orientation_zeta=task.orientation_zeta
+            if cfg.orientation_zeta is None
+            else cfg.orientation_zeta,
         )
 
     def for_physics_rate(self, physics_hz: float) -> AdaptorConfig:
@@ -215,6 +223,7 @@ class Adaptor:
         self._soft_threshold_n = cfg.soft_threshold_n  # resolved once, not per tick
         # the orientation gains follow the wrist's inertia (rotation_scale), relative to I_ref
         self._rot_by_inertia = cfg.rotation_scale == "inertia" and cfg.reference_mass_kg is not None
+        self._rot_zeta = imp.ORIENTATION_ZETA if cfg.orientation_zeta is None else cfg.orientation_zeta
         self._ref_inertia_kg_m2 = (
             cfg.orientation_ratio * cfg.reference_mass_kg if cfg.reference_mass_kg is not None else None
         )
@@ -418,10 +427,13 @@ class Adaptor:
                 g.rot_stiffness_nm_per_rad,
                 m_eff[3:],
                 cfg.physics_period_s,
+                zeta=self._rot_zeta,
                 max_ratio=cfg.orientation_damping_max_ratio,
             )
         else:
-            g.rot_damping_nms_per_rad = imp.orientation_damping(g.rot_stiffness_nm_per_rad)
+            g.rot_damping_nms_per_rad = imp.orientation_damping(
+                g.rot_stiffness_nm_per_rad, self._rot_zeta
+            )
             if cfg.orientation_damping == "unit_capped":
                 cap = imp.rotational_damping_cap(
                     m_eff[3:], cfg.physics_period_s, cfg.orientation_damping_max_ratio

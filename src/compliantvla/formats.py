@@ -278,6 +278,10 @@ class TaskSpec:
     # meant for (None: no scaling; LIBERO's armature-heavy Panda: scaled to OSC's bandwidth).
     contact_stiffness_n_per_m: float = 8.0e4  # MuJoCo, measured (scripts/first_touch.py R2)
     reference_mass_kg: float | None = None
+    # The orientation damping ratio on the wrist's own inertia, where the gains follow it (with a
+    # reference mass; None: the adaptor's 0.707). ManiSkill's light wrist: overdamped, so a turn
+    # takes as long per env step as under its benchmark controller (docs/RESULTS.md).
+    orientation_zeta: float | None = None
 
     def __post_init__(self) -> None:
         check_choice("TaskSpec.motion_axis_role", self.motion_axis_role, MOTION_AXIS_ROLES)

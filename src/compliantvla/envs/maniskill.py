@@ -98,6 +98,14 @@ def _spec(task_id: str, instruction: str, steps: int, notes: str, lo: float, hi:
         # PhysX: scripts/first_touch.py T1 adaptor 0-3 0 found one first touch (289 N at 42 cm/s,
         # m_eff 1.9 kg): k = F^2 / (v^2 m) = 2.5e5 N/m; one sample, see docs/RESULTS.md
         contact_stiffness_n_per_m=2.5e5,
+        # Free motion at pd_ee_delta_pose's pace (the stand-ins' tracking_gain 0.3 is calibrated on
+        # it): the translational K scaled by M_eff / 3.5 kg (M_eff ~8.6/4.6/7.9 kg, no armature), and
+        # D_o on the wrist's own inertia (0.13/0.26/0.012 kg m^2) at zeta 2.5: the unit-inertia D_o
+        # was zeta ~6.5 about the tool axis (21-28 % of a turn per env step against the baseline's
+        # 40 %), zeta 0.707 made 70-100 % (the stand-in's chunk loop then oscillates: 0/10).
+        # Tuned on T1 clean seeds 0-9 (docs/RESULTS.md, "ManiSkill's free-motion pace").
+        reference_mass_kg=3.5,
+        orientation_zeta=2.5,
     )
 
 
