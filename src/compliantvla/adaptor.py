@@ -167,9 +167,7 @@ class AdaptorConfig:
             reference_mass_kg=task.reference_mass_kg
             if cfg.reference_mass_kg is None
             else cfg.reference_mass_kg,
-            orientation_zeta=task.orientation_zeta
-            if cfg.orientation_zeta is None
-            else cfg.orientation_zeta,
+            orientation_zeta=task.orientation_zeta if cfg.orientation_zeta is None else cfg.orientation_zeta,
         )
 
     def for_physics_rate(self, physics_hz: float) -> AdaptorConfig:
@@ -431,9 +429,7 @@ class Adaptor:
                 max_ratio=cfg.orientation_damping_max_ratio,
             )
         else:
-            g.rot_damping_nms_per_rad = imp.orientation_damping(
-                g.rot_stiffness_nm_per_rad, self._rot_zeta
-            )
+            g.rot_damping_nms_per_rad = imp.orientation_damping(g.rot_stiffness_nm_per_rad, self._rot_zeta)
             if cfg.orientation_damping == "unit_capped":
                 cap = imp.rotational_damping_cap(
                     m_eff[3:], cfg.physics_period_s, cfg.orientation_damping_max_ratio
