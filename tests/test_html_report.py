@@ -164,3 +164,175 @@ def test_report_of_older_results_without_traces_or_new_keys(tmp_path: Path) -> N
         "stiffness_by_phase.png",
     ]
     assert "Robustness" not in md and "profiles" not in md
+
+
+# ---------------------------------------------------------------------------------------------- the paper
+
+PAPER_TEX = Path(__file__).resolve().parents[2] / "shared" / "paper" / "compliantvla-adaptor.tex"
+# What the paper's .tex states in numbers (read by hand from its Results sections; the test below
+# checks these against the .tex itself where it is on disk)
+PAPER_AVERAGE = {"baseline": 0.0986, "adaptor": 0.1729}  # "increases from 9.86% to 17.29%"
+PAPER_MAX = {"baseline": 0.54, "adaptor": 0.76}  # "a maximum success rate of only 54%" / "76%"
+PAPER_STIFFNESS = {"R1": [800.0, 1000.0], "R2": [400.0, 600.0]}  # push / wipe, real world
+
+
+def test_paper_results_file_holds_what_the_paper_says() -> None:
+    from compliantvla.evaluation.html_report import load_paper_results
+
+    paper = load_paper_results()
+    assert "tab:task_list_simulation" in paper["source"] and "Simulation results" in paper["source"]
+    sim, real = paper["simulation"], paper["real_world"]
+    assert sim["average_success_rate"] == PAPER_AVERAGE and sim["max_success_rate"] == PAPER_MAX
+    assert {t: real["tasks"][t]["adaptor_stiffness_range"] for t in ("R1", "R2")} == PAPER_STIFFNESS
+    assert paper["force_rule"]["limit_n"] == 30.0 and paper["force_rule"]["consecutive_violations"] == 3
+    assert list(sim["tasks"]) == [f"T{i}" for i in range(1, 9)]
+    # the .tex has no per-task success rate (only a bar chart image): none is made up
+    assert all(t["success_rate"] is None for t in [*sim["tasks"].values(), *real["tasks"].values()])
+    assert sim["tasks"]["T1"]["vlas"] == ["RDT-1B"] and sim["tasks"]["T6"]["vlas"] == ["Pi0", "OpenVLA-oft"]
+    assert "T2b" in paper["unmapped"]
+
+
+@pytest.mark.skipif(not PAPER_TEX.is_file(), reason=f"the paper's source is not here ({PAPER_TEX})")
+def test_paper_results_file_matches_the_tex() -> None:
+    from compliantvla.evaluation.html_report import load_paper_results
+
+    tex = PAPER_TEX.read_text(encoding="utf-8")
+    paper = load_paper_results()
+    sim, real = paper["simulation"], paper["real_world"]
+    avg = re.search(r"increases from ([\d.]+)\\% to ([\d.]+)\\%", tex)
+    assert avg and [float(v) / 100 for v in avg.groups()] == pytest.approx(list(PAPER_AVERAGE.values()))
+    assert [float(v) / 100 for v in re.findall(r"maximum success rate of only (\d+)\\%", tex)] == list(
+        PAPER_MAX.values()
+    )
+    # every percentage in the text: the damping ratio, "0% in some tasks", the maxima and averages,
+    # so there is no per-task success rate the JSON could have missed
+    assert set(re.findall(r"([\d.]+(?:--[\d.]+)?)\\%", tex)) == {"10--20", "0", "54", "76", "9.86", "17.29"}
+    wipe = re.search(r"stiffness in range of \$\[(\d+),(\d+)\]\$", tex)
+    push = re.search(r"higher stiffness in \$\[(\d+),(\d+)\]\$", tex)
+    assert wipe and push
+    assert real["tasks"]["R2"]["adaptor_stiffness_range"] == [float(v) for v in wipe.groups()]
+    assert real["tasks"]["R1"]["adaptor_stiffness_range"] == [float(v) for v in push.groups()]
+    assert "(7/8)" in tex and sim["tasks_improved"] == "7/8"
+    assert "force threshold of 30N" in tex and "three consecutive" in tex
+    # the task table: Task N & (\textbf{Name}) description
+    rows = re.findall(r"Task (\d) & \(\\textbf\{([^}]+)\}\) ([^\\]+)", tex)
+    assert [(f"T{n}", name) for n, name, _ in rows] == [(t, v["name"]) for t, v in sim["tasks"].items()]
+    for n, _, start in rows:
+        assert sim["tasks"][f"T{n}"]["description"].startswith(start.strip())
+    for task in ("R1", "R2"):
+        assert real["tasks"][task]["name"] in tex
+
+
+def test_paper_section_beside_a_real_run(run_dir: Path) -> None:
+    md = (run_dir / "report.md").read_text()
+    sec = md.split("## The paper's numbers (reference)", 1)[1].split("\n## ", 1)[0]
+    assert "A reference, not a replication" in sec
+    assert "scripted stand-in" in sec and "RDT-1B on ManiSkill; Pi0, OpenVLA-oft on LIBERO" in sec
+    lo, hi = PAPER_STIFFNESS["R2"]
+    rows = [ln for ln in sec.splitlines() if ln.startswith("| R2 |")]
+    assert len(rows) == 2  # one per severity (two stand-in policies)
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert cells[2] == "real world: wipe the whiteboard and clean the mark" and cells[3] == "Pi0.5"
+        assert cells[4] == "not reported" and cells[7] == f"{lo:.0f}-{hi:.0f}"
+        assert cells[8].endswith(" N/m")  # our applied stiffness beside it
+    avg = f"{100 * PAPER_AVERAGE['baseline']:.2f}% -> {100 * PAPER_AVERAGE['adaptor']:.2f}%"
+    assert avg == "9.86% -> 17.29%" and avg in sec
+    assert "- (no simulation task of the paper in this run)" in sec
+
+
+def test_paper_section_for_simulation_tasks(tmp_path: Path) -> None:
+    """A LIBERO task the paper reports (T4) and one it cannot be mapped for (T2b)."""
+    from compliantvla.evaluation.report import write_results
+
+    def rec(task: str, stage: str, seed: int, outcome: str) -> dict:
+        return {"task": task, "stage": stage, "seed": seed, "outcome": outcome, "policy": "scripted",
+                "coach": "rules" if stage == "adaptor" else "none", "steps": 50}  # fmt: skip
+
+    records = [rec("T4", "baseline", s, "force_violation" if s else "success") for s in range(4)]
+    records += [rec("T4", "adaptor", s, "success") for s in range(4)]
+    records += [rec("T2b", stage, 0, "success") for stage in ("baseline", "adaptor")]
+    write_results(tmp_path, records, {"policy": "scripted stand-in (test)", "coach": "rules"})
+    md = write_report(tmp_path).markdown.read_text()
+    sec = md.split("## The paper's numbers (reference)", 1)[1].split("\n## ", 1)[0]
+    row = next(ln for ln in sec.splitlines() if ln.startswith("| T4 |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:8] == [
+        "T4",
+        "scripted",
+        "Task 4: Open Drawer (LIBERO, simulation)",
+        "Pi0, OpenVLA-oft",
+        "not in the text (bar chart only)",
+        "25% -> 100%",
+        "75% -> 0%",
+        "-",
+    ]
+    assert "frequently end in force violations" in cells[9]
+    assert "| T2b |" not in sec and "Left out (not mapped unambiguously to the paper): T2b:" in sec
+    assert "| average success over the simulation tasks, baseline -> adaptor | 9.86% -> 17.29%" in sec
+    assert "scripted: 25.00% -> 100.00% (mean over 1 task)" in sec
+    assert (
+        "| highest success of any task (and VLA), baseline / adaptor | 54% / 76% | scripted: 25% / 100% |"
+        in sec
+    )
+    assert "scripted: 1/1" in sec and "scripted stand-in (test)" in sec
+
+
+# ---------------------------------------------------------------------------------------------- --episodes
+
+
+def _profile_captions(md: str) -> list[str]:
+    sec = md.split("## Force and stiffness profiles", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"!\[([^\]]*)\]\(report/([^)]+)\)", sec)
+
+
+def test_report_draws_the_chosen_episodes_only(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    default = _profile_captions((run_dir / "report.md").read_text())
+    assert [f for _, f in default] == ["R2_severity_0_profile.png", "R2_severity_1_profile.png"]
+    try:
+        assert main(["report", str(run_dir), "--episodes", "R2:adaptor:1:1, R2:baseline:0"]) == 0
+        md = (run_dir / "report.md").read_text()
+        chosen = _profile_captions(md)
+        # the baseline without a severity: the episode at both severities of the sweep
+        assert [f for _, f in chosen] == [
+            "R2_adaptor_1_severity_1_profile.png",
+            "R2_baseline_0_severity_0_profile.png",
+            "R2_baseline_0_severity_1_profile.png",
+        ]
+        assert chosen[0][0].startswith("R2 adaptor, seed 1, severity 1, ")
+        assert "Episodes chosen with `--episodes`: R2:adaptor:1:1, R2:baseline:0." in md
+        page = (run_dir / "report.html").read_text()
+        n_img = md.count("![")
+        assert page.count("<img ") == n_img and f'data-figures="{n_img}"' in page
+        for _, name in chosen:
+            img = Image.open(run_dir / "report" / name)
+            assert img.width > 300 and img.height > 200
+    finally:
+        assert main(["report", str(run_dir)]) == 0  # the default again, for the tests after this one
+    assert [f for _, f in _profile_captions((run_dir / "report.md").read_text())] == [f for _, f in default]
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize(
+    ("choice", "phrase"),
+    [
+        ("R2:adaptor:7", "--episodes R2:adaptor:7: not in the run"),
+        ("R1:adaptor:0", "--episodes R1:adaptor:0: not in the run"),
+        ("R2:adaptor:0:0.5", "--episodes R2:adaptor:0:0.5: not in the run"),
+        ("R2:adapter:0", "stage must be one of baseline, adaptor"),
+        ("R2:adaptor:first", "seed must be an integer"),
+        ("R2:adaptor", "expected TASK:STAGE:SEED or TASK:STAGE:SEED:SEVERITY"),
+    ],
+)
+def test_bad_episodes_is_one_line_and_writes_nothing(
+    run_dir: Path, capsys: pytest.CaptureFixture[str], choice: str, phrase: str
+) -> None:
+    before = (run_dir / "report.md").read_text()
+    assert main(["report", str(run_dir), "--episodes", choice]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and phrase in err[0] and "Traceback" not in captured.err, captured.err
+    assert not captured.out
+    assert (run_dir / "report.md").read_text() == before
+    if "not in the run" in phrase:
+        assert "(it holds tasks R2; stages baseline, adaptor; seeds 0-1; severities 0, 1)" in err[0]

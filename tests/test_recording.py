@@ -171,10 +171,10 @@ def test_run_record_video_and_tick_log(tmp_path: Path) -> None:
 
 
 def test_record_errors_are_one_line(tmp_path: Path) -> None:
-    res = _run_cli("run", "--task", "R2", "--record", "rerun", "--out", str(tmp_path), timeout=60)
+    res = _run_cli("run", "--task", "R2", "--record", "gif", "--out", str(tmp_path), timeout=60)
     assert res.returncode == 2
     assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
-    assert "--record" in res.stderr and "video" in res.stderr
+    assert "--record" in res.stderr and "video" in res.stderr and "rerun" in res.stderr
 
 
 def test_record_video_without_opencv_is_one_line(tmp_path: Path) -> None:

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, NoReturn
 import numpy as np
 
 from compliantvla import __version__
+from compliantvla.cli_record import add_record_parser
 from compliantvla.coach.factory import COACH_KINDS
 from compliantvla.config_cli import Configs, add_knob_args, config_meta, explicit_dests, resolve
 from compliantvla.formats import APPROACH_GATES, STAGES, Stage
@@ -163,7 +164,8 @@ def _impedance_range(text: str) -> tuple[float, float]:
     return lo, hi
 
 
-RECORD_KINDS = ("video",)  # --record (evaluation/runner.py RECORD_KINDS)
+RECORD_KINDS = ("video", "rerun", "lerobot")  # --record (evaluation/runner.py RECORD_KINDS)
+VIEWERS = ("rerun",)  # --viewer (evaluation/rerun_log.py)
 
 
 def _record_kinds(text: str) -> tuple[str, ...]:
@@ -176,7 +178,8 @@ def _record_kinds(text: str) -> tuple[str, ...]:
 
 
 def _check_recording(args: argparse.Namespace) -> None:
-    """``--record video`` needs OpenCV: say so in one line before any episode runs."""
+    """``--record video`` needs OpenCV, ``--record rerun`` and ``--viewer rerun`` rerun-sdk: say so
+    in one line before any episode runs."""
     if "video" in args.record:
         from compliantvla.evaluation.video import VideoUnavailableError, require_cv2
 
@@ -184,6 +187,42 @@ def _check_recording(args: argparse.Namespace) -> None:
             require_cv2()
         except VideoUnavailableError as err:
             raise UserError(str(err), code=1) from None
+    if "rerun" in args.record or _wants_viewer(args):
+        from compliantvla.evaluation.rerun_log import RerunUnavailableError, require_rerun
+
+        try:
+            require_rerun("--record rerun" if "rerun" in args.record else "--viewer rerun")
+        except RerunUnavailableError as err:
+            raise UserError(str(err), code=1) from None
+    if "lerobot" in args.record:  # the lerobot extra (evaluation/lerobot_dataset.py)
+        from compliantvla.evaluation.lerobot_dataset import LeRobotUnavailableError, import_lerobot
+
+        try:
+            import_lerobot()
+        except LeRobotUnavailableError as err:
+            raise UserError(str(err), code=1) from None
+
+
+def _wants_viewer(args: argparse.Namespace) -> bool:
+    return getattr(args, "viewer", None) is not None or getattr(args, "viewer_url", None) is not None
+
+
+def _viewer_url(args: argparse.Namespace) -> str | None:
+    """Where episodes stream live (``--viewer rerun``): ``--viewer-url``, else a viewer spawned now
+    (once for the whole run; pool workers and Ray actors connect to it); None without ``--viewer``."""
+    if not _wants_viewer(args):
+        return None
+    if args.viewer_url:
+        from compliantvla.evaluation.rerun_log import probe_viewer
+
+        probe_viewer(args.viewer_url)  # nothing there: one line now, not a stalled flush per episode
+        return args.viewer_url
+    from compliantvla.evaluation.rerun_log import RerunUnavailableError, spawn_viewer
+
+    try:
+        return spawn_viewer()
+    except RerunUnavailableError as err:
+        raise UserError(str(err), code=1) from None
 
 
 def _add_protocol_args(p: argparse.ArgumentParser) -> None:
@@ -320,10 +359,27 @@ def _add_protocol_args(p: argparse.ArgumentParser) -> None:
         type=_record_kinds,
         default=(),
         metavar="KINDS",
-        help="what else each episode saves: video (an mp4 of both cameras side by side with a force "
-        "and stiffness overlay, a frame every --video-every env steps: videos/<task>_<stage>_<seed>.mp4 "
-        "(eval), "
-        "episode.mp4 (run); renders the cameras, so it costs time; default: none)",
+        help="what else each episode saves, comma-separated: video (an mp4 of both cameras side by side "
+        "with a force and stiffness overlay, a frame every --video-every env steps: "
+        "videos/<task>_<stage>_<seed>.mp4 (eval), episode.mp4 (run)); rerun (a rerun .rrd: both cameras, "
+        "wrench, K, D, alpha, phase, target vs actual pose on sim time: rerun/<task>_<stage>_<seed>.rrd "
+        "(eval), episode.rrd (run)); lerobot (a LeRobot dataset of the episodes: both cameras, state, "
+        "actions, wrench, K, D, phase, the coach's reasons at the env step rate: lerobot/ (eval and run)); "
+        "all render the cameras, so they cost time; default: none",
+    )
+    p.add_argument(
+        "--viewer",
+        choices=list(VIEWERS),
+        default=None,
+        help="stream every episode live to a rerun viewer (spawned on port 9876 unless --viewer-url "
+        "names a running one): the same entities as --record rerun; renders the cameras",
+    )
+    p.add_argument(
+        "--viewer-url",
+        default=None,
+        metavar="URL",
+        help="--viewer rerun: a running viewer or `rerun --serve-grpc` to connect to, e.g. "
+        "rerun+http://127.0.0.1:9876/proxy (implies --viewer rerun; no viewer is spawned)",
     )
     p.add_argument(
         "--video-every",
@@ -395,6 +451,10 @@ def _open_journal(args: argparse.Namespace, out: Path, run_meta: dict) -> Episod
         tmp.unlink(missing_ok=True)
     for tmp in out.glob("**/videos/.*.tmp.mp4"):  # videos likewise
         tmp.unlink(missing_ok=True)
+    for tmp in out.glob("**/rerun/.*.tmp.rrd"):  # and rerun recordings
+        tmp.unlink(missing_ok=True)
+    for tmp in out.glob("**/lerobot_episodes/.*.tmp"):  # and LeRobot episode bundles
+        tmp.unlink(missing_ok=True)
     return EpisodeJournal.resume(
         path, config, meta, warn=lambda text: print(f"compliantvla {args.cmd}: {text}", file=sys.stderr)
     )
@@ -419,6 +479,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for stage in stages:
         check_choice("--stages entry", stage, STAGES)
     cfgs = _configs(args)
+    if args.ray_address is not None:
+        from compliantvla.evaluation.ray_pool import RayUnavailableError, probe_address, require_ray
+
+        try:
+            require_ray(args.ray_address)
+        except RayUnavailableError as err:
+            raise UserError(str(err), code=1) from None
+        probe_address(args.ray_address)  # nothing listening: one line now, not after minutes of retries
+    # on Ray, --workers is the number of actors; not given: one per CPU of the cluster (0)
+    ray_default = args.ray_address is not None and "workers" not in getattr(args, "given", set())
+    _check_recording(args)
     cfg = EvalConfig(
         tasks=tasks,
         episodes=args.episodes,
@@ -426,14 +497,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
         stages=stages,
         severity=args.severity[0],
         coach=cfgs.coach,
-        workers=args.workers,
+        workers=0 if ray_default else args.workers,
         protocol=cfgs.protocol,
         policy=cfgs.policy,
         tick_log=args.tick_log,
         record=args.record,
         video_every_steps=args.video_every,
+        viewer_url=_viewer_url(args),
+        ray_address=args.ray_address,
     )
-    _check_recording(args)
     if Stage.ADAPTOR in stages and cfgs.coach.kind in ("openai", "replay"):
         from compliantvla.evaluation.runner import make_coach
 
@@ -443,6 +515,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     total = len(severities) * len(tasks) * len(stages) * args.episodes
     t0 = time.perf_counter()
     run_meta = {"tasks": list(tasks), "episodes": args.episodes, "seed": args.seed}
+    if args.ray_address is not None:
+        run_meta["ray_address"] = args.ray_address
     journal = _open_journal(args, out, run_meta)
     keys = {k for sev in severities for k in episode_keys(dataclasses.replace(cfg, severity=sev))}
     resumed = len(keys & journal.done)
@@ -459,6 +533,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     # results.json is derived from the journal: this run's episodes and those it resumed
     records = sort_records(journal.records, tasks, severities)
+    if "lerobot" in args.record:  # built from every episode's bundle, resumed ones too (cli_record.py)
+        from compliantvla.cli_record import describe, write_eval_datasets
+
+        for dataset in write_eval_datasets(out, records, severities):
+            print(f"lerobot: {describe(dataset)}")
     result = report.write_results(
         out, records, _meta(args, {**run_meta, "wall_s": wall, "resumed_episodes": resumed})
     )
@@ -563,32 +642,65 @@ def cmd_run(args: argparse.Namespace) -> int:
     coach = make_coach(cfgs.coach, args.task, args.seed) if args.stage == Stage.ADAPTOR else None
     render = protocol.frame_every_steps > 0 or (coach is not None and coach.needs_images)
     video = "video" in args.record  # rendering costs time: only when a video is asked for
-    env = make_env(args.task, render=render or cfgs.policy.needs_images or video)
+    viewer_url = _viewer_url(args)
+    rrd = "rerun" in args.record
+    frames_wanted = video or rrd or viewer_url is not None or "lerobot" in args.record
+    env = make_env(args.task, render=render or cfgs.policy.needs_images or frames_wanted)
     recording = EpisodeRecording(tick_log=args.tick_log, video_every_steps=args.video_every)
+    sinks: list = []
     try:
         if video:
             from compliantvla.evaluation.video import EpisodeVideo
 
-            recording.video = EpisodeVideo(
-                out / "episode.mp4",
-                fps=env.task.control_hz / args.video_every,  # video time = episode time
-                force_limit_n=protocol.force_limit_n,
-                title=f"{args.task} {args.stage} seed {args.seed}",
+            sinks.append(
+                EpisodeVideo(
+                    out / "episode.mp4",
+                    fps=env.task.control_hz / args.video_every,  # video time = episode time
+                    force_limit_n=protocol.force_limit_n,
+                    title=f"{args.task} {args.stage} seed {args.seed}",
+                )
             )
+        if rrd or viewer_url is not None:
+            from compliantvla.evaluation.rerun_log import EpisodeRerun
+
+            sinks.append(
+                EpisodeRerun(
+                    out / "episode.rrd" if rrd else None,
+                    viewer_url=viewer_url,
+                    name=f"{args.task} {args.stage} seed {args.seed}",
+                    force_limit_n=protocol.force_limit_n,
+                )
+            )
+        from compliantvla.evaluation.frame_sinks import fan_out
+
+        recording.video = fan_out(sinks)
+        lerobot = None
+        if "lerobot" in args.record:  # every step's images for the dataset (evaluation/lerobot_dataset.py)
+            from compliantvla.evaluation.lerobot_dataset import LeRobotFrames
+
+            lerobot = recording.video = LeRobotFrames(recording.video, args.video_every)
+            recording.video_every_steps = 1
         policy = make_policy(cfgs.policy, args.task, args.severity[0], env)
         record, trace, frames = run_episode(env, policy, args.stage, args.seed, coach, protocol, recording)
         ticks_per_step = env.task.ticks_per_step
     except BaseException:
-        if recording.video is not None:
-            recording.video.abort()
+        for sink in sinks:
+            sink.abort()
         raise
     finally:
         env.close()
-    if recording.video is not None:
-        recording.video.close()
+    for sink in sinks:
+        if hasattr(sink, "finish"):
+            sink.finish(trace)  # rerun: the steps no frame came for, from the trace
+        else:
+            sink.close()
     if args.tick_log:
         save_tick_log(out / "ticks.npz", recording.ticks, ticks_per_step)
     record["severity"] = args.severity[0]
+    if lerobot is not None:
+        from compliantvla.cli_record import describe, write_run_dataset
+
+        print(f"lerobot: {describe(write_run_dataset(out, lerobot, trace, record, env))}")
     np.savez_compressed(
         out / "trace.npz", **{k: np.asarray(v, dtype=str if k == "phase" else None) for k, v in trace.items()}
     )
@@ -812,8 +924,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from compliantvla.evaluation.html_report import write_report
+    from compliantvla.evaluation.html_report import EpisodeChoiceError, parse_episode_choices, write_report
 
+    try:
+        episodes = None if args.episodes is None else parse_episode_choices(args.episodes)
+    except EpisodeChoiceError as err:
+        raise UserError(f"--episodes {err}") from None
     src = Path(args.results)
     if not src.is_dir():
         what = "is a file, not a folder" if src.exists() else "no such folder"
@@ -822,7 +938,14 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise UserError(
             f"{args.results}: holds neither results.json nor episodes.jsonl (an `eval --out` folder)"
         )
-    files = write_report(src, warn=lambda text: print(f"compliantvla {args.cmd}: {text}", file=sys.stderr))
+    try:
+        files = write_report(
+            src,
+            warn=lambda text: print(f"compliantvla {args.cmd}: {text}", file=sys.stderr),
+            episodes=episodes,
+        )
+    except EpisodeChoiceError as err:
+        raise UserError(f"--episodes {err}") from None
     print(files.markdown)
     print(files.html)
     return 0
@@ -865,7 +988,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stages", default="baseline,adaptor", help=f"comma-separated: {', '.join(STAGES)}")
     p.add_argument("--out", default="runs/eval", help="output folder (results.json, traces, plots)")
     p.add_argument(
-        "--workers", type=_positive_int, default=min(2, os.cpu_count() or 1), help="worker processes"
+        "--workers",
+        type=_positive_int,
+        default=min(2, os.cpu_count() or 1),
+        help="worker processes (with --ray-address: Ray actors; not given there: one per CPU of the cluster)",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="ADDR",
+        help="run the episodes on a Ray cluster: auto (the one `ray start --head` started here), "
+        "HOST:PORT or ray://HOST:PORT; results stream into the same episodes.jsonl (needs the ray extra)",
     )
     p.add_argument("--no-plots", action="store_true", help="no figures and no report (results files only)")
     p.add_argument(
@@ -996,9 +1129,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "results", help="an `eval --out` folder (results.json, or the episodes.jsonl of a run cut short)"
     )
+    p.add_argument(
+        "--episodes",
+        default=None,
+        metavar="TASK:STAGE:SEED[:SEVERITY],...",
+        help="draw the force/stiffness profiles of these episodes only (e.g. R2:adaptor:0,R2:baseline:0; "
+        "without SEVERITY, at every severity of a sweep); default: each task's first seed, both stages",
+    )
     p.set_defaults(func=cmd_report)
 
     add_robot_sim_parser(sub, common)
+    add_record_parser(sub, common)  # `record`: LeRobot demonstrations (cli_record.py)
 
     p = sub.add_parser("bench", help="VIC tick vs. mj_step timing on the R2 scene", parents=[common])
     p.add_argument("--ticks", type=_positive_int, default=5000)

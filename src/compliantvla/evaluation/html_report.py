@@ -10,7 +10,11 @@ run never got to write results: a crashed run is readable too; traces for the pr
 - the paired differences on the same seeds: both success rates with Wilson intervals, the
   difference, the discordant pairs and McNemar's exact p;
 - the adaptor's applied stiffness per coach phase, where the records have it;
-- force/stiffness profiles of each task's first seed with the coach's phases shaded (from traces);
+- the paper's own numbers beside ours, as a reference (``data/paper_results.json``, read from the
+  paper's .tex: its ``source`` names the table and sections);
+- force/stiffness profiles with the coach's phases shaded (from traces): each task's first seed in
+  both stages, or the episodes chosen with ``episodes=`` (``compliantvla report DIR --episodes
+  TASK:STAGE:SEED[:SEVERITY],...``);
 - the robustness curve over the stand-in's severity when the run swept it.
 
 Figures are PNGs in ``DIR/report/`` (linked from the Markdown) and inlined as base64 data URLs in
@@ -23,6 +27,9 @@ from __future__ import annotations
 
 import base64
 import html
+import importlib.resources
+import json
+import math
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -39,6 +46,8 @@ from compliantvla.formats import OUTCOMES, STAGES, Stage
 REPORT_MD = "report.md"
 REPORT_HTML = "report.html"
 FIGURE_DIR = "report"
+PAPER_RESULTS = "paper_results.json"  # in compliantvla/evaluation/data/ (package data)
+PAPER_SECTION = "The paper's numbers (reference)"
 
 
 @dataclass
@@ -63,6 +72,38 @@ class Section:
 
     title: str
     blocks: list[str | Table | FigureRef] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class EpisodeChoice:
+    """One episode whose profile the report draws: ``TASK:STAGE:SEED[:SEVERITY]``.
+
+    ``severity`` None: the episode at every severity of the run (a run of one severity has one).
+    """
+
+    task: str
+    stage: str
+    seed: int
+    severity: float | None = None
+
+    def label(self) -> str:
+        """The choice as it is written on the command line."""
+        tail = "" if self.severity is None else f":{self.severity:g}"
+        return f"{self.task}:{self.stage}:{self.seed}{tail}"
+
+
+class EpisodeChoiceError(ValueError):
+    """A chosen episode that is malformed or not in the run (one line; the CLI names ``--episodes``)."""
+
+
+@dataclass(frozen=True)
+class _ChosenTrace:
+    """A chosen episode resolved against the run: its severity, outcome and trace file."""
+
+    choice: EpisodeChoice
+    severity: float | None
+    outcome: str
+    path: Path
 
 
 @dataclass
@@ -105,6 +146,48 @@ def load_run(results_dir: str | os.PathLike[str], warn: Any = None) -> dict:
     sev = meta.get("severity")
     sevs = sev if isinstance(sev, list) else [sev] if sev is not None else []
     return write_results(folder, sort_records(records, tasks, sevs), meta)
+
+
+def load_paper_results() -> dict:
+    """What the paper reports, as read from its .tex (``evaluation/data/paper_results.json``).
+
+    Keys: ``source`` (where in the .tex), ``per_task_numbers`` (why there are none per task),
+    ``force_rule``, ``simulation`` (averages, maxima and the tasks T1-T8 with their VLAs),
+    ``real_world`` (R1, R2: the adaptor's stiffness ranges) and ``unmapped`` (our task ids left out,
+    with the reason).
+    """
+    resource = importlib.resources.files("compliantvla.evaluation") / "data" / PAPER_RESULTS
+    return json.loads(resource.read_text(encoding="utf-8"))
+
+
+def parse_episode_choices(text: str) -> list[EpisodeChoice]:
+    """``"R2:adaptor:0,R2:baseline:0:0.5"`` -> the choices, in order, without repeats.
+
+    Raises EpisodeChoiceError (one line) for an empty list or a malformed item; whether the episodes
+    are in a run is checked against the run (``write_report``).
+    """
+    choices: list[EpisodeChoice] = []
+    for item in (part.strip() for part in text.split(",")):
+        parts = item.split(":")
+        if len(parts) not in (3, 4) or not all(parts):
+            raise EpisodeChoiceError(f"{item!r}: expected TASK:STAGE:SEED or TASK:STAGE:SEED:SEVERITY")
+        task, stage, seed_text = parts[:3]
+        if stage not in STAGES:
+            raise EpisodeChoiceError(f"{item!r}: stage must be one of {', '.join(STAGES)}, got {stage!r}")
+        try:
+            seed = int(seed_text)
+        except ValueError:
+            raise EpisodeChoiceError(f"{item!r}: seed must be an integer, got {seed_text!r}") from None
+        severity = None
+        if len(parts) == 4:
+            try:
+                severity = float(parts[3])
+            except ValueError:
+                raise EpisodeChoiceError(f"{item!r}: severity must be a number, got {parts[3]!r}") from None
+            if not math.isfinite(severity):
+                raise EpisodeChoiceError(f"{item!r}: severity must be finite")
+        choices.append(EpisodeChoice(task, stage, seed, severity))
+    return list(dict.fromkeys(choices))
 
 
 def _pct(x: float | None) -> str:
@@ -312,6 +395,227 @@ def _stiffness_section(doc: Mapping[str, Any], fig_dir: Path) -> Section | None:
     )
 
 
+def _rate_pair(rows: Mapping[str, Mapping[str, Any]], key: str) -> str:
+    """``baseline -> adaptor`` of one summary key (a fraction), ``-`` for a stage not run."""
+    return " -> ".join(
+        _pct(rows[s].get(key)) if s in rows and rows[s].get(key) is not None else "-" for s in STAGES
+    )
+
+
+def _stiffness_span(row: Mapping[str, Any] | None) -> str:
+    """The applied stiffness of an adaptor summary row, lowest to highest over phases and axes."""
+    phases = (row or {}).get("stiffness_by_phase") or {}
+    lows = [v for st in phases.values() for v in st.get("min") or [] if v is not None]
+    highs = [v for st in phases.values() for v in st.get("max") or [] if v is not None]
+    return f"{min(lows):.0f}-{max(highs):.0f} N/m" if lows and highs else "-"
+
+
+def _mean_pair(policy: str, rates: Mapping[str, Sequence[float]]) -> str:
+    """``policy: 10.00% -> 20.00% (mean over N tasks)``: per-task success rates averaged per stage."""
+    pair = " -> ".join(f"{100 * sum(rates[s]) / len(rates[s]):.2f}%" if rates.get(s) else "-" for s in STAGES)
+    n = max(len(v) for v in rates.values())
+    return f"{policy}: {pair} (mean over {n} task{'s' if n != 1 else ''})"
+
+
+def _improved(
+    policy: str,
+    by_task_policy: Mapping[tuple[str, str], Mapping[str, Mapping[str, Any]]],
+    paper_tasks: Mapping[str, Any],
+) -> str:
+    """``policy: k/n``: of the paper's simulation tasks in the run, where the adaptor's success was higher."""
+    pairs = [
+        stages
+        for (task, pol), stages in by_task_policy.items()
+        if pol == policy and task in paper_tasks and all(s in stages for s in STAGES)
+    ]
+    better = sum(s[Stage.ADAPTOR]["success_rate"] > s[Stage.BASELINE]["success_rate"] for s in pairs)
+    return f"{policy}: {better}/{len(pairs)}"
+
+
+def _paper_success(value: Any) -> str:
+    """The paper's per-task success (null in the data: the .tex has none) as a table cell."""
+    if value is None:
+        return "not in the text (bar chart only)"
+    return " -> ".join(_pct(value.get(s)) for s in STAGES)
+
+
+def _paper_section(doc: Mapping[str, Any], paper: Mapping[str, Any] | None = None) -> Section:
+    """The paper's reported numbers beside this run's, per task the paper also reports."""
+    paper = paper if paper is not None else load_paper_results()
+    sim, real, unmapped = paper["simulation"], paper["real_world"], paper.get("unmapped", {})
+    meta = doc["meta"]
+    by_task_policy: dict[tuple[str, str], dict[str, Mapping[str, Any]]] = {}
+    for r in doc["summary"]:
+        by_task_policy.setdefault((r["task"], r["policy"]), {})[r["stage"]] = r
+    rows: list[list[str]] = []
+    left_out: list[str] = []
+    sim_rates: dict[str, dict[str, list[float]]] = {}
+    for (task, policy), stages in by_task_policy.items():
+        if task in unmapped:
+            left_out.append(f"{task}: {unmapped[task]}")
+            continue
+        ours = [
+            _rate_pair(stages, "success_rate"),
+            _rate_pair(stages, "force_violation_rate"),
+            _stiffness_span(stages.get(Stage.ADAPTOR)),
+        ]
+        if task in sim["tasks"]:
+            ref = sim["tasks"][task]
+            for stage, row in stages.items():
+                sim_rates.setdefault(policy, {}).setdefault(stage, []).append(row["success_rate"])
+            paper_cells = [
+                f"{ref['paper_task']}: {ref['name']} ({ref['benchmark']}, simulation)",
+                ", ".join(ref["vlas"]),
+                _paper_success(ref.get("success_rate")),
+                "-",
+                ref.get("note") or "no per-task force figure",
+            ]
+        elif task in real["tasks"]:
+            ref = real["tasks"][task]
+            lo, hi = ref["adaptor_stiffness_range"]
+            paper_cells = [
+                f"real world: {ref['name']}",
+                ", ".join(real["vlas"]),
+                "not reported",
+                f"{lo:.0f}-{hi:.0f}",
+                ref.get("note") or "",
+            ]
+        else:
+            paper_cells = ["not reported by the paper", "-", "-", "-", "-"]
+        (p_task, p_vlas, p_success, p_stiff, p_note) = paper_cells
+        rows.append([task, policy, p_task, p_vlas, p_success, ours[0], ours[1], p_stiff, ours[2], p_note])
+    header = [
+        "task (ours)",
+        "policy (ours)",
+        "paper's task",
+        "paper's VLAs",
+        "paper: success baseline -> adaptor",
+        "ours: success baseline -> adaptor",
+        "ours: force violations baseline -> adaptor",
+        "paper: adaptor stiffness",
+        "ours: adaptor stiffness (applied, min-max)",
+        "the paper says",
+    ]
+    avg, best = sim["average_success_rate"], sim["max_success_rate"]
+    suite_rows = [
+        [
+            "average success over the simulation tasks, baseline -> adaptor",
+            f"{100 * avg['baseline']:.2f}% -> {100 * avg['adaptor']:.2f}% ({sim['average_over']})",
+            "; ".join(_mean_pair(policy, by) for policy, by in sim_rates.items())
+            or "- (no simulation task of the paper in this run)",
+        ],
+        [
+            "highest success of any task (and VLA), baseline / adaptor",
+            f"{_pct(best['baseline'])} / {_pct(best['adaptor'])}",
+            "; ".join(
+                f"{policy}: " + " / ".join(_pct(max(by[s])) if by.get(s) else "-" for s in STAGES)
+                for policy, by in sim_rates.items()
+            )
+            or "-",
+        ],
+        [
+            "tasks where the adaptor's success was higher",
+            f"{sim['tasks_improved']} (simulation)",
+            "; ".join(_improved(policy, by_task_policy, sim["tasks"]) for policy in sim_rates) or "-",
+        ],
+        [
+            "force rule",
+            f"|F| > {paper['force_rule']['limit_n']:g} N on {paper['force_rule']['axes']}, "
+            f"{paper['force_rule']['consecutive_violations']} consecutive samples",
+            f"|F| > {meta.get('force_limit_n', 30.0):g} N on any axis, "
+            f"{meta.get('violation_rule', '3 consecutive samples')}",
+        ],
+    ]
+    vlas_by_benchmark: dict[str, dict[str, None]] = {}
+    for ref in sim["tasks"].values():
+        vlas_by_benchmark.setdefault(ref["benchmark"], {}).update(dict.fromkeys(ref["vlas"]))
+    sim_vlas = "; ".join(f"{', '.join(v)} on {bench}" for bench, v in vlas_by_benchmark.items())
+    blocks: list[str | Table | FigureRef] = [
+        f"A reference, not a replication: the paper's numbers come from real VLAs ({sim_vlas} in "
+        f"simulation; {', '.join(real['vlas'])} on a real Franka Panda for the push and the wipe), on "
+        f"the paper's own scenes and hardware. This run's come from {meta.get('policy', '-')} "
+        f"(coach `{meta.get('coach', '-')}`) on compliantvla's scenes: a difference between the two "
+        "says nothing about the paper's claim either way.",
+        f"Source: {paper['source']}. Per-task numbers: {paper['per_task_numbers']}. Stiffness unit in "
+        f"the paper: {real['stiffness_unit']}.",
+    ]
+    if rows:
+        blocks.append(Table(header, rows))
+    if left_out:
+        blocks.append("Left out (not mapped unambiguously to the paper): " + " ".join(left_out))
+    blocks.append(Table(["", "paper", "ours (this run)"], suite_rows))
+    return Section(PAPER_SECTION, blocks)
+
+
+def resolve_episode_choices(
+    doc: Mapping[str, Any], folder: Path, choices: Sequence[EpisodeChoice]
+) -> list[_ChosenTrace]:
+    """The traces of the chosen episodes, one per (choice, severity); EpisodeChoiceError (one line)
+    for a choice that is not in the run or whose episode left no trace with a step."""
+    eps = doc["episodes"]
+    sevs = _severities(eps)
+    out: list[_ChosenTrace] = []
+    for c in choices:
+        found = [
+            r
+            for r in eps
+            if r["task"] == c.task
+            and r["stage"] == c.stage
+            and int(r["seed"]) == c.seed
+            and (
+                c.severity is None
+                or (r.get("severity") is not None and math.isclose(float(r["severity"]), c.severity))
+            )
+        ]
+        if not found:
+            seeds = sorted({int(r["seed"]) for r in eps})
+            held = (
+                f"tasks {', '.join(dict.fromkeys(r['task'] for r in eps))}; "
+                f"stages {', '.join(dict.fromkeys(r['stage'] for r in eps))}; "
+                f"seeds {seeds[0]}-{seeds[-1]}"
+                + (f"; severities {', '.join(f'{s:g}' for s in sevs)}" if sevs else "")
+            )
+            raise EpisodeChoiceError(f"{c.label()}: not in the run {folder} (it holds {held})")
+        for r in found:
+            sev = None if r.get("severity") is None else float(r["severity"])
+            sub = folder if len(sevs) <= 1 or sev is None else folder / f"severity_{sev:g}"
+            path = sub / "traces" / f"{c.task}_{c.stage}_{c.seed}.npz"
+            where = "" if len(sevs) <= 1 or sev is None else f" at severity {sev:g}"
+            if not path.exists():
+                raise EpisodeChoiceError(f"{c.label()}: no trace{where} ({path} does not exist)")
+            if not len(plots.load_trace(path)["time_s"]):
+                raise EpisodeChoiceError(f"{c.label()}: the episode{where} ended before its first step")
+            out.append(_ChosenTrace(c, sev, str(r.get("outcome", "-")), path))
+    return out
+
+
+def _chosen_profiles_section(
+    doc: Mapping[str, Any], chosen: Sequence[_ChosenTrace], fig_dir: Path
+) -> Section:
+    """One profile figure per chosen episode (``--episodes``), in the order chosen."""
+    sevs = _severities(doc["episodes"])
+    limit = doc["meta"].get("force_limit_n", 30.0)
+    labels = dict.fromkeys(ch.choice.label() for ch in chosen)
+    blocks: list[str | Table | FigureRef] = [f"Episodes chosen with `--episodes`: {', '.join(labels)}."]
+    for ch in chosen:
+        c = ch.choice
+        several = len(sevs) > 1 and ch.severity is not None
+        tag = f"_severity_{ch.severity:g}" if several else ""
+        what = f"{c.task} {c.stage}, seed {c.seed}" + (f", severity {ch.severity:g}" if several else "")
+        fig = plots.plot_trace(
+            plots.load_trace(ch.path),
+            fig_dir / f"{c.task}_{c.stage}_{c.seed}{tag}_profile.png",
+            f"{what} ({ch.outcome})",
+            force_limit_n=limit,
+        )
+        blocks.append(
+            FigureRef(
+                fig, f"{what}, {ch.outcome}: |F| per axis and applied stiffness; background: coach phase."
+            )
+        )
+    return Section("Force and stiffness profiles", blocks)
+
+
 def _profiles_section(doc: Mapping[str, Any], folder: Path, fig_dir: Path) -> Section | None:
     eps = doc["episodes"]
     sevs = _severities(eps)
@@ -354,19 +658,30 @@ def _robustness_section(doc: Mapping[str, Any], fig_dir: Path) -> Section | None
     )
 
 
-def build_sections(doc: Mapping[str, Any], folder: Path, fig_dir: Path) -> list[Section]:
-    """Every section of the report for a results document (figures are written to ``fig_dir``)."""
+def build_sections(
+    doc: Mapping[str, Any],
+    folder: Path,
+    fig_dir: Path,
+    episodes: Sequence[EpisodeChoice] | None = None,
+) -> list[Section]:
+    """Every section of the report for a results document (figures are written to ``fig_dir``).
+
+    ``episodes``: the episodes whose profiles are drawn (None: each task's first seed, both
+    stages); every one is checked against the run before any figure is written.
+    """
     if not doc["episodes"]:
         raise ValueError(f"{folder}: the results hold no episode, nothing to report")
+    chosen = resolve_episode_choices(doc, folder, episodes) if episodes else None
     fig_dir.mkdir(parents=True, exist_ok=True)
     sections = [
         _run_section(doc, folder),
         _success_section(doc, fig_dir),
         _outcome_section(doc, fig_dir),
         _paired_section(doc),
+        _paper_section(doc),
         _stiffness_section(doc, fig_dir),
         _robustness_section(doc, fig_dir),
-        _profiles_section(doc, folder, fig_dir),
+        _chosen_profiles_section(doc, chosen, fig_dir) if chosen else _profiles_section(doc, folder, fig_dir),
     ]
     return [s for s in sections if s is not None]
 
@@ -465,15 +780,23 @@ def render_html(title: str, sections: Sequence[Section]) -> str:
     return "\n".join(out) + "\n"
 
 
-def write_report(results_dir: str | os.PathLike[str], warn: Any = None) -> ReportFiles:
+def write_report(
+    results_dir: str | os.PathLike[str],
+    warn: Any = None,
+    episodes: Sequence[EpisodeChoice] | str | None = None,
+) -> ReportFiles:
     """Write ``report.md``, ``report.html`` and the figures (``report/*.png``) of a results folder.
 
-    Raises ValueError (a one-line CLI error) when the folder holds no results or journal.
+    ``episodes``: whose force/stiffness profiles to draw, as choices or the ``--episodes`` text
+    ``TASK:STAGE:SEED[:SEVERITY],...`` (None: each task's first seed). Raises ValueError (a one-line
+    CLI error) when the folder holds no results or journal; EpisodeChoiceError (a ValueError) for a
+    chosen episode that is malformed or not in the run, before anything is written.
     """
     folder = Path(results_dir)
+    choices = parse_episode_choices(episodes) if isinstance(episodes, str) else episodes
     doc = load_run(folder, warn)
     fig_dir = folder / FIGURE_DIR
-    sections = build_sections(doc, folder, fig_dir)
+    sections = build_sections(doc, folder, fig_dir, choices)
     title = f"compliantvla evaluation: {folder.resolve().name}"
     md_path, html_path = folder / REPORT_MD, folder / REPORT_HTML
     md, page = render_markdown(title, sections, folder), render_html(title, sections)

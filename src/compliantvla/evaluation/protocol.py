@@ -242,6 +242,9 @@ class FrameInfo:
     stiffness_n_per_m: np.ndarray  # (3,) applied K
     phase: str
     hold: bool  # a zero-motion step after the policy was lost
+    # every trace field at this env step (``_trace_buffers``' keys: D, alpha, EE and target pose,
+    # action, ...) for a recorder that logs more than the overlay (``evaluation/rerun_log.py``)
+    row: dict[str, Any] = field(default_factory=dict)
 
 
 class FrameSink(Protocol):
@@ -466,6 +469,7 @@ def run_episode(
                 trace["stiffness_n_per_m"][i],
                 str(trace["phase"][i]),
                 bool(trace["hold"][i]),
+                row={k: v[i] for k, v in trace.items()},
             )
             video.add_frame(imgs, info)
 

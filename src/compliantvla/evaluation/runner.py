@@ -6,7 +6,11 @@ LIBERO takes ~5 s per build); ``env.reset(seed)`` sets the whole initial state, 
 depend on which process ran which episode (``tests/test_eval_workers.py``). Results come back as
 plain dicts; traces of every episode are written (via a rename: never half-written) to
 ``out/traces/<task>_<stage>_<seed>.npz``; with ``tick_log`` the physics-rate log beside it
-(``<task>_<stage>_<seed>.ticks.npz``), with ``record`` "video" ``out/videos/<task>_<stage>_<seed>.mp4``.
+(``<task>_<stage>_<seed>.ticks.npz``), with ``record`` "video" ``out/videos/<task>_<stage>_<seed>.mp4``,
+with "rerun" ``out/rerun/<task>_<stage>_<seed>.rrd`` (``viewer_url``: streamed live to a rerun viewer),
+with "lerobot" the episode's dataset frames ``out/lerobot_episodes/<task>_<stage>_<seed>.npz`` (the
+caller builds the LeRobot dataset from them: ``evaluation/lerobot_dataset.py``).
+With ``ray_address`` the same jobs run on a Ray cluster instead (``evaluation/ray_pool.py``).
 With a ``journal`` (``evaluation/journal.py``) each record is appended and fsync-ed the moment it
 is back, and the episodes the journal already holds are skipped (``eval --resume``).
 """
@@ -27,6 +31,7 @@ import numpy as np
 from compliantvla import tasks
 from compliantvla.coach.factory import CoachSpec, build_coach
 from compliantvla.envs.base import Env
+from compliantvla.evaluation.frame_sinks import fan_out
 from compliantvla.evaluation.journal import EpisodeJournal, EpisodeKey
 from compliantvla.evaluation.protocol import EpisodeRecording, ProtocolConfig, run_episode
 from compliantvla.formats import STAGES, Stage
@@ -48,17 +53,23 @@ class EvalConfig:
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     policy: PolicySpec = field(default_factory=PolicySpec)  # --policy ...: built in the worker
     # what each episode keeps beyond its record and trace (never changes the episode): the
-    # physics-rate tick log (--tick-log) and RECORD_KINDS (--record video)
+    # physics-rate tick log (--tick-log) and RECORD_KINDS (--record video,rerun)
     tick_log: bool = False
     record: tuple[str, ...] = ()
     video_every_steps: int = 1  # --video-every: a frame every k env steps (rendering is the cost)
+    viewer_url: str | None = None  # --viewer rerun: each episode streamed live to this rerun viewer
+    # --ray-address: run the episodes on this Ray cluster (auto, HOST:PORT, ray://HOST:PORT); the
+    # number of actors is ``workers`` (0: one per CPU of the cluster)
+    ray_address: str | None = None
 
     @property
     def seeds(self) -> list[int]:
         return list(range(self.seed, self.seed + self.episodes))
 
 
-RECORD_KINDS: tuple[str, ...] = ("video",)  # --record: an mp4 per episode (evaluation/video.py)
+# --record: an mp4 per episode (evaluation/video.py), an .rrd per episode (evaluation/rerun_log.py),
+# a LeRobot dataset of the episodes (evaluation/lerobot_dataset.py)
+RECORD_KINDS: tuple[str, ...] = ("video", "rerun", "lerobot")
 
 # Each backend's task ids, from the one registry (compliantvla/tasks.py); kept for code that read them here.
 MANISKILL_TASK_IDS = task_ids("maniskill")
@@ -146,8 +157,9 @@ _WORKER_ENVS: _EnvCache | None = None  # the pool worker's own cache (set by _in
 
 def _needs_render(cfg: EvalConfig, stage: str) -> bool:
     coach_images = stage == Stage.ADAPTOR and _coach_needs_images(cfg.coach)
-    video = "video" in cfg.record  # rendering costs time: only when a video is asked for
-    return cfg.protocol.frame_every_steps > 0 or coach_images or cfg.policy.needs_images or video
+    # rendering costs time: only when a video, a rerun recording or a live view is asked for
+    frames = any(k in cfg.record for k in RECORD_KINDS) or cfg.viewer_url is not None
+    return cfg.protocol.frame_every_steps > 0 or coach_images or cfg.policy.needs_images or frames
 
 
 def _save_trace(path: Path, trace: dict) -> None:
@@ -190,32 +202,57 @@ def _run_one(
     recording = EpisodeRecording(
         tick_log=cfg.tick_log and bool(trace_dir), video_every_steps=cfg.video_every_steps
     )
+    video = rerun = None
     if trace_dir and "video" in cfg.record:
         from compliantvla.evaluation.video import EpisodeVideo
 
-        recording.video = EpisodeVideo(
+        video = EpisodeVideo(
             Path(trace_dir).parent / "videos" / f"{name}.mp4",
             fps=env.task.control_hz / cfg.video_every_steps,  # video time = episode time
             force_limit_n=cfg.protocol.force_limit_n,
             title=f"{task} {stage} seed {seed}",
         )
+    rrd = trace_dir is not None and "rerun" in cfg.record
+    if rrd or cfg.viewer_url is not None:
+        from compliantvla.evaluation.rerun_log import EpisodeRerun
+
+        rerun = EpisodeRerun(
+            Path(trace_dir).parent / "rerun" / f"{name}.rrd" if rrd and trace_dir else None,
+            viewer_url=cfg.viewer_url,
+            name=f"{task} {stage} seed {seed}",
+            force_limit_n=cfg.protocol.force_limit_n,
+        )
+    recording.video = fan_out([s for s in (video, rerun) if s is not None])
+    lerobot = None
+    if trace_dir and "lerobot" in cfg.record:  # every step's images for the dataset, one render for all
+        from compliantvla.evaluation.lerobot_dataset import LeRobotFrames
+
+        lerobot = recording.video = LeRobotFrames(recording.video, cfg.video_every_steps)
+        recording.video_every_steps = 1
     try:
         record, trace, _ = run_episode(env, policy, stage, seed, coach, cfg.protocol, recording)
     except BaseException:
-        if recording.video is not None:
-            recording.video.abort()
+        for sink in (video, rerun):
+            if sink is not None:
+                sink.abort()
         raise
     finally:
         if hasattr(policy, "close"):
             policy.close()  # network clients: one connection per episode
-    if recording.video is not None:
-        recording.video.close()
+    if video is not None:
+        video.close()
+    if rerun is not None:
+        rerun.finish(trace)  # the steps no frame came for (--video-every, no rendering) from the trace
     record["severity"] = cfg.severity
     if trace_dir:
         trace_path = Path(trace_dir) / f"{name}.npz"
         _save_trace(trace_path, trace)
         if recording.tick_log:
             save_tick_log(tick_log_path(trace_path), recording.ticks, env.task.ticks_per_step)
+        if lerobot is not None:
+            from compliantvla.evaluation.lerobot_dataset import bundle_path
+
+            lerobot.save(bundle_path(Path(trace_dir).parent, name), trace, record, env)
     return record
 
 
@@ -335,7 +372,11 @@ def run_eval(
             on_episode(rec)
 
     builds = 0
-    if cfg.workers <= 1 or len(jobs) <= 1:
+    if cfg.ray_address is not None and jobs:
+        from compliantvla.evaluation.ray_pool import run_on_ray
+
+        builds = run_on_ray(cfg, jobs, trace_dir, finished)
+    elif cfg.workers <= 1 or len(jobs) <= 1:
         envs = _EnvCache()
         try:
             for key in jobs:
