@@ -166,9 +166,7 @@ def test_resume_on_ray_keeps_envs_and_ends_with_the_full_set(
 
 def test_ray_address_without_ray_is_one_line(tmp_path: Path) -> None:
     argv = ["eval", "--tasks", "R2", "--episodes", "1", "--ray-address", "auto", "--out", str(tmp_path)]
-    no_ray = "import sys; sys.modules['ray'] = None"
-    code = f"{no_ray}; from compliantvla.cli import main; sys.exit(main({argv!r}))"
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    res = run_cli(*argv, timeout=60, without=["ray"])
     assert res.returncode == 1
     assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert "[ray]" in res.stderr and "--ray-address" in res.stderr

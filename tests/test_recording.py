@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -178,11 +177,8 @@ def test_record_errors_are_one_line(tmp_path: Path) -> None:
 
 
 def test_record_video_without_opencv_is_one_line(tmp_path: Path) -> None:
-    # a cv2 that cannot be imported (a None entry in sys.modules makes `import cv2` fail)
     argv = ["run", "--task", "R2", "--max-steps", "2", "--record", "video", "--out", str(tmp_path)]
-    no_cv2 = "import sys; sys.modules['cv2'] = None"
-    code = f"{no_cv2}; from compliantvla.cli import main; sys.exit(main({argv!r}))"
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    res = run_cli(*argv, timeout=60, without=["cv2"])
     assert res.returncode == 1
     assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert "[video]" in res.stderr

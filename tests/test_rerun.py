@@ -17,7 +17,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -224,11 +223,7 @@ def test_eval_viewer_streams_live_to_a_rerun_server(tmp_path: Path) -> None:
 def test_record_rerun_without_rerun_is_one_line(tmp_path: Path) -> None:
     for flags in (["--record", "rerun"], ["--viewer", "rerun"]):
         argv = ["run", "--task", "R2", "--max-steps", "2", *flags, "--out", str(tmp_path)]
-        no_rerun = "import sys; sys.modules['rerun'] = None"
-        code = f"{no_rerun}; from compliantvla.cli import main; sys.exit(main({argv!r}))"
-        res = subprocess.run(
-            [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT
-        )
+        res = run_cli(*argv, timeout=60, without=["rerun"])
         assert res.returncode == 1, res.stderr
         assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
         assert "[rerun]" in res.stderr and flags[0] in res.stderr
