@@ -34,7 +34,6 @@ from compliantvla.evaluation.plots import load_trace
 from compliantvla.evaluation.protocol import ProtocolConfig
 from compliantvla.evaluation.runner import TIMING_KEYS, EvalConfig, run_eval
 
-ROOT = Path(__file__).resolve().parents[1]
 ENV = {"OPENBLAS_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 JOB = ["--tasks", "R1,R2", "--episodes", "2", "--seed", "3", "--max-steps", "30", "--no-plots"]
 RAY_CPUS = 2

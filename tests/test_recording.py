@@ -25,7 +25,6 @@ from compliantvla.evaluation.plots import load_trace, plot_trace
 from compliantvla.evaluation.protocol import ProtocolConfig
 from compliantvla.evaluation.runner import EvalConfig, run_eval, tick_log_path
 
-ROOT = Path(__file__).resolve().parents[1]
 TRACE_KEYS_NEW = ("action", "joint_pos_rad", "joint_torque_nm", "episode_config_json")
 ADAPTOR_INTERNALS = (
     "coach_stiffness_n_per_m",

@@ -33,7 +33,6 @@ from cli_run import run_cli
 from compliantvla.evaluation.plots import load_trace
 from compliantvla.evaluation.rerun_log import APPLICATION_ID, ENTITIES, SERIES, TIMELINE
 
-ROOT = Path(__file__).resolve().parents[1]
 ENV = {"OPENBLAS_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 
 
