@@ -18,12 +18,13 @@ Gain pipeline per tick (SPEC.md section 2)::
     D_final  = 2 zeta sqrt(K_final M_eff),  M_eff = diag(Lambda)[:3], zeta = 0.7
     K_o      = 0.15 K_final,  D_o = 2 * 0.707 sqrt(K_o)  (SPEC's unit inertia; the inertia-aware
                modes "unit_capped" / "lambda" measured worse on ManiSkill T1, docs/RESULTS.md)
-    with a reference mass m_ref (LIBERO): K_o = 0.15 K * I_o / (0.15 m_ref) out of contact, 0.15 K
-               in contact, D_o = 2 * 0.707 sqrt(K_o I_o), I_o = diag(Lambda)[3:] (rotation_scale)
+    with a reference mass m_ref (LIBERO, ManiSkill): K_o = 0.15 K * I_o / (0.15 m_ref), 1x-20x, out
+               of contact, 0.15 K in contact, D_o = 2 zeta_o sqrt(K_o I_o), I_o = diag(Lambda)[3:]
+               (rotation_scale; zeta_o the task's orientation_zeta: 0.707, ManiSkill 2.5)
 
 Gain decreases pass the filter at once (``fast_gain_decrease``; the safe direction), increases go
-through the filter and the tank. With ``reference_mass_kg`` (the task's, e.g. LIBERO), K_final is
-scaled by M_eff / m_ref per axis so free motion keeps the baseline controller's bandwidth.
+through the filter and the tank. With ``reference_mass_kg`` (the task's: LIBERO, ManiSkill), K_final
+is scaled by M_eff / m_ref per axis so free motion keeps the baseline controller's bandwidth.
 
 The Cartesian target is "measured pose + row" per env step (the OSC convention) by default; with
 ``MotionConfig(enabled=True)`` it is ``motion.EquilibriumTarget``: the rows' deltas integrated with
