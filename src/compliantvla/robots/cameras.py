@@ -42,6 +42,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from compliantvla.robots import sim_cameras
+
 IMAGE_SIZE_PX = 224  # envs/mujoco/scene.py IMAGE_SIZE_PX; policies/openpi.py LIBERO_IMAGE_SIZE_PX
 CAMERA_NAMES = ("wrist", "overview")
 FITS = ("crop", "pad")
@@ -102,6 +104,12 @@ def _one_line(text: object) -> str:
     return " ".join(str(text).split())
 
 
+def _percentiles_ms(values_s: np.ndarray) -> dict[str, float]:
+    """p50/p99/max of ``values_s`` (non-empty) in ms."""
+    ms = values_s * 1e3
+    return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
+
+
 class Camera:
     """A frame source in its own thread; subclasses implement ``_open``, ``_grab`` and ``_release``.
 
@@ -128,8 +136,7 @@ class Camera:
         self.rate_hz = rate_hz if rate_hz is not None else DEFAULT_RATE_HZ.get(self.kind, 30.0)
         self.size_px = size_px
         self.fit = fit
-        # a frame older than three periods (at least 0.2 s) counts as stale when read
-        self.stale_after_s = stale_after_s if stale_after_s is not None else max(0.2, 3.0 / self.rate_hz)
+        self._stale_after_s = stale_after_s
         self.error: str | None = None
         self.frames = 0
         self._latest: Frame | None = None
@@ -139,6 +146,14 @@ class Camera:
         self._intervals_s = np.zeros(_INTERVALS)
         self._first_capture_s = math.nan
         self._last_capture_s = math.nan
+
+    @property
+    def stale_after_s(self) -> float:
+        """A frame older than this counts as stale when read: as given, or three periods of the
+        rate (which a file or recording may set on opening), at least 0.2 s."""
+        if self._stale_after_s is not None:
+            return self._stale_after_s
+        return max(0.2, 3.0 / self.rate_hz)
 
     # --- subclass interface -----------------------------------------------------------------
 
@@ -203,12 +218,7 @@ class Camera:
             "error": self.error,
         }
         if n:
-            iv = self._intervals_s[:n] * 1e3
-            out["interval_ms"] = {
-                "p50": float(np.percentile(iv, 50)),
-                "p99": float(np.percentile(iv, 99)),
-                "max": float(iv.max()),
-            }
+            out["interval_ms"] = _percentiles_ms(self._intervals_s[:n])
         return out
 
     def close(self, timeout_s: float = 2.0) -> None:
@@ -301,7 +311,6 @@ class OpenCVCamera(Camera):
             fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
             if not self._file_rate_given and fps > 0:
                 self.rate_hz = fps
-                self.stale_after_s = max(0.2, 3.0 / fps)
         else:
             cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
             cap.set(cv2.CAP_PROP_FPS, self.rate_hz)
@@ -463,8 +472,6 @@ class SimCamera(Camera):
         return f"sim ({self.robot_ip})"
 
     def _open(self) -> None:
-        from compliantvla.robots import sim_cameras
-
         if self.name not in sim_cameras.SIM_CAMERAS:
             raise ValueError(f"robot-sim renders {', '.join(sim_cameras.SIM_CAMERAS)}, not {self.name!r}")
         try:
@@ -478,8 +485,6 @@ class SimCamera(Camera):
         self._block.request(self._index, self.rate_hz)
 
     def _grab(self) -> tuple[np.ndarray, float | None, float | None] | None:
-        from compliantvla.robots import sim_cameras
-
         block, i = self._block, self._index
         waited_s = 0.0
         poll_s = min(0.005, 0.25 / self.rate_hz)
@@ -565,12 +570,7 @@ class FrameAgeLog:
         n = min(self.reads, len(self.ages_s))
         out: dict[str, Any] = {"reads": self.reads, "stale_reads": self.stale}
         if n:
-            a = self.ages_s[:n] * 1e3
-            out["age_ms"] = {
-                "p50": float(np.percentile(a, 50)),
-                "p99": float(np.percentile(a, 99)),
-                "max": float(a.max()),
-            }
+            out["age_ms"] = _percentiles_ms(self.ages_s[:n])
         return out
 
 

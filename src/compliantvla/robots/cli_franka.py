@@ -157,12 +157,13 @@ def cmd_run_franka(
     from compliantvla.robots.cameras import parse_camera_spec
 
     specs = {"wrist": args.wrist_camera, "overview": args.overview_camera}
-    for name, spec in specs.items():  # a malformed spec or a missing library: one line, before connecting
-        cam = parse_camera_spec(name, spec, args.robot_ip)
+    # a malformed spec or a missing library: one line, before connecting
+    cams = [parse_camera_spec(name, spec, args.robot_ip) for name, spec in specs.items()]
+    for cam in cams:
         if cam is not None:
             cam.check_available()
     coach_images = args.stage == Stage.ADAPTOR and cfgs.coach.needs_images
-    if (cfgs.policy.needs_images or coach_images) and "none" in (s.strip().lower() for s in specs.values()):
+    if (cfgs.policy.needs_images or coach_images) and None in cams:
         who = "--policy " + cfgs.policy.kind if cfgs.policy.needs_images else "--coach " + cfgs.coach.kind
         raise UserError(
             f"{who} needs camera images: pass --wrist-camera and --overview-camera (sim for a robot-sim; "

@@ -1135,7 +1135,7 @@ class FrankaEnv:
             frame = cam.latest()
             if frame is not None:
                 out[name] = frame.image
-                self._frame_ages[name].add(now - frame.capture_monotonic_s, cam.stale_after_s)
+                self._frame_ages[name].add(frame.age_s(now), cam.stale_after_s)
         return out
 
     def camera_error(self) -> str | None:

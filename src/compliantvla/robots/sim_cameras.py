@@ -34,9 +34,9 @@ SERVER_GONE_S = 2.0  # the renderer's heartbeat older than this: robot-sim is go
 REQUEST_TTL_S = 1.0  # a camera is rendered while a client asked for it within this time
 
 # header (float64 indices)
-_READY, _FAILED, _SERVER_BEAT = 0, 1, 2
+_FAILED, _SERVER_BEAT = 0, 1
 _CAM0, _CAM_STRIDE = 8, 8  # per camera: base + offset
-_SEQ, _CAP_MONO, _CAP_WALL, _SIM_TIME, _REQ_BEAT, _REQ_RATE = 0, 1, 2, 3, 4, 5
+_SEQ, _CAP_MONO, _SIM_TIME, _REQ_BEAT, _REQ_RATE = 0, 1, 2, 3, 4
 _HEADER = _CAM0 + _CAM_STRIDE * len(SIM_CAMERAS)
 _IMAGE_BYTES = SIZE_PX * SIZE_PX * 3
 
@@ -113,13 +113,12 @@ class FrameBlock:
 
     # --- robot-sim side ---------------------------------------------------------------------
 
-    def write(self, cam: int, image: np.ndarray, capture_s: float, wall_s: float, sim_s: float) -> None:
+    def write(self, cam: int, image: np.ndarray, capture_s: float, sim_s: float) -> None:
         base = _CAM0 + _CAM_STRIDE * cam
         h = self.header
         h[base + _SEQ] += 1.0  # odd: readers retry
         self.images[cam] = image
         h[base + _CAP_MONO] = capture_s
-        h[base + _CAP_WALL] = wall_s
         h[base + _SIM_TIME] = sim_s
         h[base + _SEQ] += 1.0
 
@@ -176,7 +175,6 @@ class SimCameraServer(threading.Thread):
         self._want = False
         self._taken = threading.Event()
         self._stop_event = threading.Event()
-        self.frames = 0
 
     def bind(self, model: Any, data: Any) -> None:
         """The simulator's compiled model and data (after it started); then ``start()``."""
@@ -184,26 +182,29 @@ class SimCameraServer(threading.Thread):
         self._qpos = np.zeros(model.nq)
         self._mocap_pos = np.zeros((model.nmocap, 3))
         self._mocap_quat = np.zeros((model.nmocap, 4))
-        self._capture = np.zeros(3)  # monotonic, wall, sim time
-        self.block.header[_READY] = 1.0
+        self._capture = np.zeros(2)  # monotonic, sim time
         self.block.header[_SERVER_BEAT] = time.monotonic()
 
     def after_step(self, sim: Any) -> None:
         """Physics thread, every step: take the state for the renderer if it asked (a few copies)."""
         if self._want:
-            d = self.data
-            np.copyto(self._qpos, d.qpos)
-            np.copyto(self._mocap_pos, d.mocap_pos)
-            np.copyto(self._mocap_quat, d.mocap_quat)
-            self._capture[:] = (time.monotonic(), time.time(), d.time)
+            self._take()
             self._want = False
             self._taken.set()
+
+    def _take(self) -> None:
+        """Copy the scene's state and stamp its capture time."""
+        d = self.data
+        np.copyto(self._qpos, d.qpos)
+        np.copyto(self._mocap_pos, d.mocap_pos)
+        np.copyto(self._mocap_quat, d.mocap_quat)
+        self._capture[:] = (time.monotonic(), d.time)
 
     def run(self) -> None:
         import mujoco
 
         block, m = self.block, self.model
-        renderer = None
+        renderer = options = None
         d = mujoco.MjData(m)
         try:
             next_s = time.monotonic()
@@ -220,15 +221,12 @@ class SimCameraServer(threading.Thread):
                     # (EGL on llvmpipe) that costs several times the picture itself
                     m.vis.quality.offsamples = OFFSAMPLES
                     renderer = mujoco.Renderer(m, SIZE_PX, SIZE_PX)
-                    self._options = mujoco.MjvOption()
+                    options = mujoco.MjvOption()
                 self._taken.clear()
                 self._want = True
                 if not self._taken.wait(0.02):  # the physics is paused: its state is still
                     self._want = False
-                    np.copyto(self._qpos, self.data.qpos)
-                    np.copyto(self._mocap_pos, self.data.mocap_pos)
-                    np.copyto(self._mocap_quat, self.data.mocap_quat)
-                    self._capture[:] = (time.monotonic(), time.time(), self.data.time)
+                    self._take()
                 d.qpos[:] = self._qpos
                 d.mocap_pos[:] = self._mocap_pos
                 d.mocap_quat[:] = self._mocap_quat
@@ -237,13 +235,12 @@ class SimCameraServer(threading.Thread):
                 capture = self._capture.copy()
                 images = []
                 for cam, _ in wanted:
-                    renderer.update_scene(d, camera=SIM_CAMERAS[cam], scene_option=self._options)
+                    renderer.update_scene(d, camera=SIM_CAMERAS[cam], scene_option=options)
                     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0  # as envs/mujoco/scene.py
                     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
                     images.append(renderer.render())
                 for (cam, _), image in zip(wanted, images, strict=True):  # the pair goes out together
-                    block.write(cam, image, capture[0], capture[1], capture[2])
-                self.frames += 1
+                    block.write(cam, image, capture[0], capture[1])
                 rate_hz = max(rate for _, rate in wanted)
                 next_s += 1.0 / rate_hz
                 wait_s = next_s - time.monotonic()
