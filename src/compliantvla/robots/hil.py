@@ -55,29 +55,50 @@ SIZE = 200
 TASK_CODES = {"R1": 1.0, "R2": 2.0}
 
 
+def block_name(prefix: str, robot_ip: str) -> str:
+    """A shared-memory name for the simulator at ``robot_ip`` (e.g. ``cvla_hil_127_0_0_1``)."""
+    return prefix + "".join(c if c.isalnum() else "_" for c in robot_ip)
+
+
 def channel_name(robot_ip: str) -> str:
-    """The shared-memory name for the simulator at ``robot_ip`` (e.g. ``cvla_hil_127_0_0_1``)."""
-    return "cvla_hil_" + "".join(c if c.isalnum() else "_" for c in robot_ip)
+    """The side channel's shared-memory name for the simulator at ``robot_ip``."""
+    return block_name("cvla_hil_", robot_ip)
+
+
+def open_block(name: str, size: int, create: bool) -> shared_memory.SharedMemory:
+    """Create (the simulator's side, which owns the block) or attach to a shared-memory block.
+
+    Creating first removes a block left behind by a simulator that was killed. Attaching raises
+    FileNotFoundError when no simulator made it.
+    """
+    if create:
+        try:
+            stale = shared_memory.SharedMemory(name=name)
+            stale.close()
+            stale.unlink()
+        except FileNotFoundError:
+            pass
+        return shared_memory.SharedMemory(name=name, create=True, size=size)
+    shm = shared_memory.SharedMemory(name=name)
+    # Python 3.11 registers an attached block with this process's resource tracker, which would
+    # unlink the simulator's block when the client exits: the simulator owns it.
+    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    return shm
+
+
+def close_block(shm: shared_memory.SharedMemory, owner: bool) -> None:
+    """Detach; the owner also removes the block."""
+    shm.close()
+    if owner:
+        with contextlib.suppress(FileNotFoundError):
+            shm.unlink()
 
 
 class HilChannel:
     """One end of the side channel. ``create=True`` on the simulator side (it owns the block)."""
 
     def __init__(self, robot_ip: str, create: bool = False) -> None:
-        name = channel_name(robot_ip)
-        if create:
-            try:  # a block left behind by a simulator that was killed
-                stale = shared_memory.SharedMemory(name=name)
-                stale.close()
-                stale.unlink()
-            except FileNotFoundError:
-                pass
-            self._shm = shared_memory.SharedMemory(name=name, create=True, size=SIZE * 8)
-        else:
-            self._shm = shared_memory.SharedMemory(name=name)
-            # Python 3.11 registers an attached block with this process's resource tracker, which
-            # would unlink the simulator's block when the client exits: the simulator owns it.
-            resource_tracker.unregister(self._shm._name, "shared_memory")  # type: ignore[attr-defined]
+        self._shm = open_block(channel_name(robot_ip), SIZE * 8, create)
         self.owner = create
         self.buf = np.ndarray((SIZE,), dtype=np.float64, buffer=self._shm.buf)
         if create:
@@ -133,7 +154,4 @@ class HilChannel:
 
     def close(self) -> None:
         del self.buf
-        self._shm.close()
-        if self.owner:
-            with contextlib.suppress(FileNotFoundError):
-                self._shm.unlink()
+        close_block(self._shm, self.owner)

@@ -20,13 +20,13 @@ a float64 header and one image slot per camera, each under a sequence lock (odd 
 
 from __future__ import annotations
 
-import contextlib
 import threading
 import time
-from multiprocessing import resource_tracker, shared_memory
 from typing import Any
 
 import numpy as np
+
+from compliantvla.robots import hil
 
 SIM_CAMERAS = ("wrist", "overview")
 SIZE_PX = 224  # cameras.IMAGE_SIZE_PX
@@ -52,25 +52,15 @@ OFFSAMPLES = 0  # multisampling of the offscreen render (franky-sim's model asks
 
 def block_name(robot_ip: str) -> str:
     """The shared-memory name of the frames for the robot-sim at ``robot_ip``."""
-    return "cvla_cam_" + "".join(c if c.isalnum() else "_" for c in robot_ip)
+    return hil.block_name("cvla_cam_", robot_ip)
 
 
 class FrameBlock:
     """One end of the frame block. ``create=True`` on robot-sim's side (it owns the block)."""
 
     def __init__(self, robot_ip: str, create: bool = False) -> None:
-        name = block_name(robot_ip)
         size = _HEADER * 8 + _IMAGE_BYTES * len(SIM_CAMERAS)
-        if create:
-            with contextlib.suppress(FileNotFoundError):  # left behind by a robot-sim that was killed
-                stale = shared_memory.SharedMemory(name=name)
-                stale.close()
-                stale.unlink()
-            self._shm = shared_memory.SharedMemory(name=name, create=True, size=size)
-        else:
-            self._shm = shared_memory.SharedMemory(name=name)
-            # Python 3.11 would unlink robot-sim's block when this process exits (see hil.py)
-            resource_tracker.unregister(self._shm._name, "shared_memory")  # type: ignore[attr-defined]
+        self._shm = hil.open_block(block_name(robot_ip), size, create)
         self.owner = create
         self.header = np.ndarray((_HEADER,), dtype=np.float64, buffer=self._shm.buf)
         self.images = np.ndarray(
@@ -136,10 +126,7 @@ class FrameBlock:
         if not hasattr(self, "header"):
             return
         del self.header, self.images
-        self._shm.close()
-        if self.owner:
-            with contextlib.suppress(FileNotFoundError):
-                self._shm.unlink()
+        hil.close_block(self._shm, self.owner)
 
 
 def add_cameras(sim: Any, prefix: str = "robot0_") -> None:
