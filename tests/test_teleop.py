@@ -214,8 +214,9 @@ class PtyCommand:
 
     def wait_for(self, pattern: str, timeout_s: float = 120.0, start: int = 0) -> re.Match:
         deadline = time.monotonic() + timeout_s
+        regex = re.compile(pattern)
         while time.monotonic() < deadline:
-            m = re.compile(pattern).search(self.output(), start)
+            m = regex.search(self.output(), start)
             if m:
                 return m
             if self.proc.poll() is not None:
@@ -366,9 +367,13 @@ def test_record_keyboard_ctrl_c_restores_the_terminal(tmp_path: Path) -> None:
 # --- without a terminal or a device: one line ---------------------------------------------------
 
 
-def _record(args: list[str], tmp_path: Path, code: str | None = None) -> subprocess.CompletedProcess:
+def _record(args: list[str], tmp_path: Path, without: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+    """``compliantvla record`` with no terminal at all (standard input /dev/null, a new session);
+    ``without``: modules made unimportable first, as ``cli_run.run_cli`` does."""
     argv = ["record", "--task", "R2", "--episodes", "1", "--out", str(tmp_path / "out"), *args]
-    prog = ["-m", "compliantvla.cli"] if code is None else ["-c", code]
+    blocked = "".join(f"sys.modules[{m!r}] = None; " for m in without)
+    code = f"import sys; {blocked}from compliantvla.cli import main; sys.exit(main(sys.argv[1:]))"
+    prog = ["-c", code] if without else ["-m", "compliantvla.cli"]
     return subprocess.run(
         [sys.executable, *prog, *argv], capture_output=True, text=True, timeout=120, cwd=ROOT,
         env={**os.environ, **ENV}, stdin=subprocess.DEVNULL, start_new_session=True,
@@ -396,22 +401,9 @@ def test_spacemouse_without_a_device_one_line(tmp_path: Path) -> None:
     assert "no SpaceMouse found" in line or "pip install -e '.[teleop]'" in line
 
 
-_NO_PYSPACEMOUSE = """
-import sys
-class _Block:
-    def find_spec(self, name, path=None, target=None):
-        if name == "pyspacemouse" or name.startswith("pyspacemouse."):
-            raise ImportError(f"No module named {name!r}", name=name)
-        return None
-sys.meta_path.insert(0, _Block())
-from compliantvla.cli import main
-sys.exit(main(sys.argv[1:]))
-"""
-
-
 def test_spacemouse_without_the_library_names_the_extra(tmp_path: Path) -> None:
     pytest.importorskip("lerobot")
-    res = _record(["--teleop", "spacemouse"], tmp_path, code=_NO_PYSPACEMOUSE)
+    res = _record(["--teleop", "spacemouse"], tmp_path, without=("pyspacemouse",))
     assert res.returncode == 1, res.stderr
     assert res.stderr.strip() == (
         "compliantvla record: --teleop spacemouse needs pyspacemouse: pip install -e '.[teleop]' "

@@ -33,9 +33,45 @@ if TYPE_CHECKING:
     from compliantvla.envs.base import Env
     from compliantvla.evaluation.lerobot_dataset import DatasetSummary, LeRobotFrames
 
-__all__ = ["add_record_parser", "cmd_record", "describe", "write_eval_datasets", "write_run_dataset"]
+__all__ = [
+    "add_record_parser",
+    "check_max_steps",
+    "cmd_record",
+    "describe",
+    "known_task",
+    "out_folder",
+    "write_eval_datasets",
+    "write_run_dataset",
+]
 
 RECORD_JSON = "record.json"
+
+
+def known_task(args: argparse.Namespace) -> str:
+    """``--task``, stripped; a ValueError unless it names a task."""
+    from compliantvla.tasks import TASKS
+
+    task = args.task.strip()
+    if task not in TASKS:
+        raise ValueError(f"--task {args.task!r}: unknown; expected one of {', '.join(TASK_IDS)}")
+    return task
+
+
+def check_max_steps(args: argparse.Namespace) -> None:
+    """``--max-steps``: none (the task's) or >= 2."""
+    if args.max_steps is not None and args.max_steps < 2:
+        raise ValueError(
+            f"--max-steps must be >= 2 (a frame pairs a step with the next), got {args.max_steps}"
+        )
+
+
+def out_folder(text: str) -> Path:
+    """``--out``, created (a file there: ``NotADirectoryError``, one line at the CLI)."""
+    out = Path(text)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(20, "Not a directory", str(out))
+    out.mkdir(parents=True, exist_ok=True)
+    return out
 
 
 def describe(summary: DatasetSummary) -> str:
@@ -151,24 +187,16 @@ def cmd_record(args: argparse.Namespace) -> int:
         return cmd_record_teleop(args)
     if getattr(args, "robot", "sim") == "franka":
         raise ValueError("--robot franka records from a human: add --teleop keyboard or --teleop spacemouse")
-    task = args.task.strip()
-    if task not in TASKS:
-        raise ValueError(f"--task {args.task!r}: unknown; expected one of {', '.join(TASK_IDS)}")
+    task = known_task(args)
     if TASKS[task].stand_in is None:
         raise ValueError(f"--task {task}: has no stand-in policy to record")
     if args.episodes < 1 or args.workers < 1:
         raise ValueError(f"--episodes and --workers must be >= 1, got {args.episodes} and {args.workers}")
     if not args.severity >= 0:
         raise ValueError(f"--severity must be >= 0, got {args.severity:g}")
-    if args.max_steps is not None and args.max_steps < 2:
-        raise ValueError(
-            f"--max-steps must be >= 2 (a frame pairs a step with the next), got {args.max_steps}"
-        )
+    check_max_steps(args)
     import_lerobot()  # before any episode runs: one line naming the extra when it is missing
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise NotADirectoryError(20, "Not a directory", str(out))
-    out.mkdir(parents=True, exist_ok=True)
+    out = out_folder(args.out)
     cfg = EvalConfig(
         tasks=(task,),
         episodes=args.episodes,

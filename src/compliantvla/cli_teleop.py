@@ -28,28 +28,40 @@ import shutil
 import sys
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from compliantvla.formats import Stage
+from compliantvla.policies.teleop import (
+    TELEOP_KINDS,
+    EpisodeEnd,
+    TeleopConfig,
+    TeleopPolicy,
+    make_teleop,
+    task_config,
+)
+from compliantvla.rotations import mat_to_rotvec
 
 if TYPE_CHECKING:
     import argparse
 
     from compliantvla.evaluation.protocol import FrameInfo
-    from compliantvla.policies.teleop import TeleopPolicy
 
 __all__ = ["OperatorEndedEnv", "StatusLine", "add_teleop_args", "cmd_record_teleop", "status_text"]
 
-RECORD_JSON = "record.json"
+# the env's failure reason when the operator ended the episode (OperatorEndedEnv.failure)
+OPERATOR_ENDS = {
+    EpisodeEnd.KEEP: "ended by the operator (Enter) before the task succeeded",
+    EpisodeEnd.DISCARD: "discarded by the operator (x)",
+    EpisodeEnd.QUIT: "discarded by the operator (q: recording stopped)",
+}
 
 
 def add_teleop_args(p: argparse.ArgumentParser) -> None:
     """``record``'s teleop flags (the robot flags come from ``robots.cli_franka.add_robot_run_args``)."""
-    from compliantvla.policies.teleop import TELEOP_KINDS, TeleopConfig
-
     defaults = TeleopConfig()
     p.add_argument(
         "--teleop",
@@ -78,7 +90,7 @@ def status_text(
     wrench_n: np.ndarray,
     stiffness_n_per_m: np.ndarray,
     phase: str,
-    teleop: Any,
+    teleop: TeleopPolicy,
 ) -> str:
     """The one-line status of an env step: step, TCP position [m], force per axis [N], K [N/m],
     phase, gripper command and the teleop's speed factor."""
@@ -90,9 +102,14 @@ def status_text(
     )
 
 
+def show_status(teleop: TeleopPolicy, *fields: Any) -> None:
+    """``status_text(*fields, teleop)`` on the teleop's terminal, one line rewritten in place
+    (carriage return, erase to the end of the line)."""
+    teleop.say(f"\r{status_text(*fields, teleop)}\x1b[K")
+
+
 class StatusLine:
-    """A ``protocol.FrameSink`` that prints the step's status (``status_text``) on the teleop's
-    terminal, one line rewritten in place (carriage return, erase to the end of the line)."""
+    """A ``protocol.FrameSink`` that prints the step's status on the teleop's terminal (``show_status``)."""
 
     def __init__(self, teleop: TeleopPolicy) -> None:
         self.teleop = teleop
@@ -100,11 +117,9 @@ class StatusLine:
 
     def add_frame(self, images: dict[str, np.ndarray], info: FrameInfo) -> None:
         """Print the status of the step that produced ``info``."""
-        row = info.row
-        text = status_text(
-            self.step, row["ee_pos_m"], info.wrench_n, info.stiffness_n_per_m, info.phase, self.teleop
+        show_status(
+            self.teleop, self.step, info.row["ee_pos_m"], info.wrench_n, info.stiffness_n_per_m, info.phase
         )
-        self.teleop._say(f"\r{text}\x1b[K")
         self.step += 1
 
 
@@ -120,7 +135,11 @@ class OperatorEndedEnv:
     """
 
     def __init__(
-        self, env: Any, teleop: TeleopPolicy, operator_judges: bool = False, on_step: Any = None
+        self,
+        env: Any,
+        teleop: TeleopPolicy,
+        operator_judges: bool = False,
+        on_step: Callable[[], None] | None = None,
     ) -> None:
         self._env = env
         self._teleop = teleop
@@ -132,8 +151,6 @@ class OperatorEndedEnv:
 
     def success(self) -> bool:
         """The env's judge; with ``operator_judges``, the operator's Enter."""
-        from compliantvla.policies.teleop import EpisodeEnd
-
         if self._on_step is not None:
             self._on_step()
         if self._env.success():
@@ -146,13 +163,7 @@ class OperatorEndedEnv:
         if fail:
             return fail
         end = self._teleop.end
-        if end is None:
-            return None
-        return {
-            "keep": "ended by the operator (Enter) before the task succeeded",
-            "discard": "discarded by the operator (x)",
-            "quit": "discarded by the operator (q: recording stopped)",
-        }[end.value]
+        return None if end is None else OPERATOR_ENDS[end]
 
 
 class _RobotSteps:
@@ -168,8 +179,6 @@ class _RobotSteps:
         self.last_row = np.zeros(7)
 
     def __call__(self) -> None:
-        from compliantvla.rotations import mat_to_rotvec
-
         s = self.env.robot_state()
         self.action.append(self.last_row.copy())
         self.joint_pos_rad.append(np.array(s.q_rad[:7], dtype=np.float64))
@@ -177,14 +186,17 @@ class _RobotSteps:
         for cam, img in self.env.render().items():
             if cam in self.images:
                 self.images[cam].append(np.asarray(img, dtype=np.uint8))
-        t = self.teleop
         law = getattr(getattr(self.env, "loop", None), "law", None)
         k = np.asarray(getattr(law, "stiffness", np.zeros(3)), dtype=np.float64)
         phase = getattr(getattr(law, "adaptor", None), "phase", None)
-        text = status_text(
-            len(self.action) - 1, s.tcp_pos_base_m, s.wrench_base_n, k, phase.value if phase else "", t
+        show_status(
+            self.teleop,
+            len(self.action) - 1,
+            s.tcp_pos_base_m,
+            s.wrench_base_n,
+            k,
+            phase.value if phase else "",
         )
-        t._say(f"\r{text}\x1b[K")
 
     def trace(
         self, trace: dict[str, np.ndarray]
@@ -218,17 +230,12 @@ class _RowTap:
 
 
 def _check(args: argparse.Namespace) -> str:
-    from compliantvla.tasks import TASK_IDS, TASKS
+    from compliantvla.cli_record import check_max_steps, known_task
 
-    task = args.task.strip()
-    if task not in TASKS:
-        raise ValueError(f"--task {args.task!r}: unknown; expected one of {', '.join(TASK_IDS)}")
+    task = known_task(args)
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.max_steps is not None and args.max_steps < 2:
-        raise ValueError(
-            f"--max-steps must be >= 2 (a frame pairs a step with the next), got {args.max_steps}"
-        )
+    check_max_steps(args)
     if args.robot == "franka":
         from compliantvla.robots.cli_franka import ROBOT_TASKS
 
@@ -242,7 +249,7 @@ def _check(args: argparse.Namespace) -> str:
 def cmd_record_teleop(args: argparse.Namespace) -> int:
     """Record teleoperated episodes (the module docstring); 130 after Ctrl-C (the episodes kept so far
     are written), 1 when no episode was kept."""
-    from compliantvla.cli_record import describe
+    from compliantvla.cli_record import RECORD_JSON, describe, out_folder
     from compliantvla.evaluation import report
     from compliantvla.evaluation.lerobot_dataset import (
         DATASET_DIR,
@@ -255,18 +262,12 @@ def cmd_record_teleop(args: argparse.Namespace) -> int:
     )
     from compliantvla.evaluation.protocol import EpisodeRecording, ProtocolConfig, run_episode
     from compliantvla.evaluation.runner import _save_trace, make_coach, make_env
-    from compliantvla.policies.teleop import START_GRIPPER, EpisodeEnd, TeleopConfig, make_teleop
     from compliantvla.tasks import TASKS
 
     task = _check(args)
-    teleop_cfg = TeleopConfig(
-        step_m=args.teleop_step_m, step_rad=args.teleop_step_rad, start_gripper=START_GRIPPER.get(task, -1.0)
-    )
+    teleop_cfg = task_config(task, step_m=args.teleop_step_m, step_rad=args.teleop_step_rad)
     import_lerobot()  # before the operator starts: one line naming the extra when it is missing
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise NotADirectoryError(20, "Not a directory", str(out))
-    out.mkdir(parents=True, exist_ok=True)
+    out = out_folder(args.out)
     (out / "traces").mkdir(exist_ok=True)
     protocol = ProtocolConfig(realtime=True, replan_steps=1, max_env_steps=args.max_steps)
     robot = args.robot == "franka"
@@ -300,7 +301,7 @@ def cmd_record_teleop(args: argparse.Namespace) -> int:
     try:
         if robot:
             try:
-                env = FrankaEnv(env_cfg, log=lambda line: teleop._say(f"{line}\n"))
+                env = FrankaEnv(env_cfg, log=lambda line: teleop.say(f"{line}\n"))
             except FrankaError as err:
                 raise ConnectionError(f"robot stopped: {err}") from err
             operator_judges = env.channel is None and not is_loopback(args.robot_ip)
@@ -308,7 +309,7 @@ def cmd_record_teleop(args: argparse.Namespace) -> int:
             env = make_env(task, render=True)  # both cameras every env step: the dataset's images
             operator_judges = False
         while len(kept) < args.episodes:
-            teleop._say(f"\n{task} {args.stage}: episode {len(kept) + 1} of {args.episodes}")
+            teleop.say(f"\n{task} {args.stage}: episode {len(kept) + 1} of {args.episodes}")
             coach = make_coach(args.coach, task, seed) if args.stage == Stage.ADAPTOR else None
             name = f"{task}_{args.stage}_{seed}"
             if robot:
@@ -333,25 +334,21 @@ def cmd_record_teleop(args: argparse.Namespace) -> int:
             record["kept"] = False
             records.append(record)
             end = teleop.end
-            keep = end is None or end is EpisodeEnd.KEEP
-            if keep and record["outcome"] == "error":
-                keep = False
-            if keep and record["steps"] >= 2:
+            if end in (None, EpisodeEnd.KEEP) and record["outcome"] != "error" and record["steps"] >= 2:
                 _save_trace(out / "traces" / f"{name}.npz", trace)
                 path = bundle_path(out, name)
-                entry = TASKS.get(task)
                 save_bundle(
                     path,
                     episode_frames(trace, record, images),
                     record,
                     instruction=env.task.instruction,
                     fps=env.task.control_hz,
-                    backend="franka" if robot else (entry.backend if entry is not None else ""),
+                    backend="franka" if robot else TASKS[task].backend,  # _check: a known task
                 )
                 record["kept"] = True
                 kept.append(path)
             rate = record.get("env_step_rate_hz")
-            teleop._say(
+            teleop.say(
                 f"\r\x1b[Kseed {seed}: {record['outcome']} {record['reason']} ({record['steps']} steps, "
                 f"{rate or 0:.1f} Hz) -> {'kept' if record['kept'] else 'discarded'}\n"
             )
@@ -362,7 +359,7 @@ def cmd_record_teleop(args: argparse.Namespace) -> int:
                 stopped = record["reason"]
                 if args.auto_recover:
                     env.recover()
-                    teleop._say("robot: automatic_error_recovery done; the arm holds its pose\n")
+                    teleop.say("robot: automatic_error_recovery done; the arm holds its pose\n")
                 break
     except KeyboardInterrupt:
         interrupted = True
@@ -373,7 +370,7 @@ def cmd_record_teleop(args: argparse.Namespace) -> int:
     play_s = time.perf_counter() - t0
     keep_outcomes = ("success",) if args.successes_only else None
     summary = None
-    if kept and any(r["kept"] and (keep_outcomes is None or r["outcome"] == "success") for r in records):
+    if any(r["kept"] and (keep_outcomes is None or r["outcome"] == "success") for r in records):
         summary = write_dataset(out / DATASET_DIR, kept, keep_outcomes=keep_outcomes)
     elif (out / DATASET_DIR).exists():
         shutil.rmtree(out / DATASET_DIR)  # an old dataset would pass for this session's

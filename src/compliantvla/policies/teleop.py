@@ -90,28 +90,22 @@ __all__ = [
     "motion_row",
     "spacemouse",
     "spacemouse_row",
+    "task_config",
 ]
 
 TELEOP_KINDS = ("keyboard", "spacemouse")
-# key -> (row index, sign): translations 0-2, rotations 3-5
+# key -> (row index, sign): translations 0-2 (w/s, a/d, r/f), rotations 3-5 (i/k, j/l, u/o)
 MOTION_KEYS: dict[str, tuple[int, float]] = {
-    "w": (0, 1.0),
-    "s": (0, -1.0),
-    "a": (1, 1.0),
-    "d": (1, -1.0),
-    "r": (2, 1.0),
-    "f": (2, -1.0),
-    "i": (3, 1.0),
-    "k": (3, -1.0),
-    "j": (4, 1.0),
-    "l": (4, -1.0),
-    "u": (5, 1.0),
-    "o": (5, -1.0),
+    key: (axis, sign)
+    for axis, (plus, minus) in enumerate(("ws", "ad", "rf", "ik", "jl", "uo"))
+    for key, sign in ((plus, 1.0), (minus, -1.0))
 }
 KEY_GRIPPER = " "
 KEYS_ENTER = ("\n", "\r")
 KEY_DISCARD = "x"
-KEY_QUIT = "q"
+KEY_EOF = "\x04"  # Ctrl-D; also what the key thread sends when the terminal (or the device) goes away
+KEYS_QUIT = ("q", KEY_EOF)
+SPACEMOUSE_BUTTON_KEYS = (KEY_GRIPPER, "\n")  # button i acts as this key: left gripper, right Enter
 KEYS_FASTER = ("+", "=")
 KEY_SLOWER = "-"
 SPEED_FACTOR = 1.25  # per +/- press
@@ -254,7 +248,6 @@ class TerminalKeys:
         self._wake_r, self._wake_w = -1, -1
         self._stop = threading.Event()
         self._old_sigterm: Any = None
-        self.eof = False  # the terminal went away
 
     def open(self) -> TerminalKeys:
         """Take the terminal (see the class docstring); ``TeleopDeviceError`` when there is none."""
@@ -301,8 +294,7 @@ class TerminalKeys:
                 data = b""
             now_s = time.monotonic()
             if not data:  # the terminal closed (hang-up): the operator is gone
-                self.eof = True
-                self.on_key("\x04", now_s)
+                self.on_key(KEY_EOF, now_s)
                 return
             for ch in data.decode("utf-8", errors="replace"):
                 if ch == "\x1b":
@@ -377,7 +369,6 @@ class TeleopPolicy:
         self.gripper = self.config.start_gripper
         self.end: EpisodeEnd | None = None
         self.raise_on_end = True  # no recorder ends the episode for us: the next infer raises
-        self.status: Callable[[str], None] | None = None  # where prompts go (the terminal)
         self._events: queue.SimpleQueue[tuple[str, float]] = queue.SimpleQueue()
         self._stats = _Stats()
         self._pending_s: list[float] = []  # arrival times of motion keys no row carried yet
@@ -385,7 +376,6 @@ class TeleopPolicy:
         if terminal:
             self.keys = TerminalKeys(self._on_key)
             self.keys.open()
-            self.status = self.keys.write
 
     # -- the key thread ------------------------------------------------------------------------
 
@@ -399,9 +389,10 @@ class TeleopPolicy:
                 out.append(self._events.get_nowait())
         return out
 
-    def _say(self, text: str) -> None:
-        if self.status is not None:
-            self.status(text)
+    def say(self, text: str) -> None:
+        """Print to the operator's terminal (prompts, the status line); nothing without one."""
+        if self.keys is not None:
+            self.keys.write(text)
 
     # -- the policy protocol -------------------------------------------------------------------
 
@@ -416,7 +407,7 @@ class TeleopPolicy:
         self._drain()
         if not self.config.wait_for_start:
             return
-        self._say(
+        self.say(
             f"\nseed {seed}: Enter starts the episode (q quits); keys: w/s a/d r/f move, i/k j/l u/o "
             "rotate, space gripper, +/- speed, Enter ends (kept), x discards\n"
         )
@@ -427,7 +418,7 @@ class TeleopPolicy:
                 continue
             if ch in KEYS_ENTER:
                 break
-            if ch == KEY_QUIT or ch == "\x04":
+            if ch in KEYS_QUIT:
                 self.end = EpisodeEnd.QUIT
                 raise PolicyError("the operator quit before the episode started")
         self._clear_motion()
@@ -466,7 +457,7 @@ class TeleopPolicy:
             self.end = EpisodeEnd.KEEP
         elif self.end is None and ch == KEY_DISCARD:
             self.end = EpisodeEnd.DISCARD
-        elif ch == KEY_QUIT or ch == "\x04":
+        elif ch in KEYS_QUIT:
             self.end = EpisodeEnd.QUIT
 
     @property
@@ -511,7 +502,7 @@ class KeyboardTeleop(TeleopPolicy):
 
     def __init__(self, config: TeleopConfig | None = None, terminal: bool = True) -> None:
         self.motion = KeyMotion()
-        self._last_row_s = None
+        self._last_row_s: float | None = None  # the previous row's time (a tap moves at least one row)
         super().__init__(config, terminal)
 
     def _press(self, ch: str, t_s: float) -> bool:
@@ -519,7 +510,7 @@ class KeyboardTeleop(TeleopPolicy):
 
     def _clear_motion(self) -> None:
         self.motion.clear()
-        self._last_row_s: float | None = None
+        self._last_row_s = None
 
     def _motion(self, now_s: float) -> np.ndarray:
         cfg = self.config
@@ -586,7 +577,7 @@ class SpaceMouseTeleop(TeleopPolicy):
             try:
                 st = self.device.read()
             except Exception:  # unplugged: the operator's input is gone
-                self._on_key("\x04", time.monotonic())
+                self._on_key(KEY_EOF, time.monotonic())
                 return
             axes = np.array([st.x, st.y, st.z, st.roll, st.pitch, st.yaw], dtype=np.float64)
             buttons = [int(b) for b in st.buttons]
@@ -594,12 +585,9 @@ class SpaceMouseTeleop(TeleopPolicy):
                 old = self._buttons
                 self._axes, self._buttons = axes, buttons
             now_s = time.monotonic()
-            for i, b in enumerate(buttons):
-                if b and not (i < len(old) and old[i]):
-                    if i == 0:
-                        self._on_key(KEY_GRIPPER, now_s)
-                    elif i == 1:
-                        self._on_key("\n", now_s)
+            for i, key in enumerate(SPACEMOUSE_BUTTON_KEYS):  # a button pressed since the last read
+                if i < len(buttons) and buttons[i] and not (i < len(old) and old[i]):
+                    self._on_key(key, now_s)
 
     def _motion(self, now_s: float) -> np.ndarray:
         cfg = self.config
@@ -625,17 +613,19 @@ def make_teleop(kind: str, config: TeleopConfig | None = None) -> TeleopPolicy:
     raise ValueError(f"--teleop {kind!r}: expected one of {', '.join(TELEOP_KINDS)}")
 
 
-def _task_config(task: str | None) -> TeleopConfig:
-    cfg = TeleopConfig()
+def task_config(task: str | None, **fields: Any) -> TeleopConfig:
+    """``TeleopConfig(**fields)`` with the start gripper of ``task``'s episodes (``START_GRIPPER``;
+    another task, or none: open)."""
+    cfg = TeleopConfig(**fields)
     return replace(cfg, start_gripper=START_GRIPPER.get(task or "", cfg.start_gripper))
 
 
 def keyboard() -> KeyboardTeleop:
     """``--policy compliantvla.policies.teleop:keyboard`` (``run``): the keyboard source with the
     defaults (task from ``COMPLIANTVLA_TELEOP_TASK`` for the start gripper, else open)."""
-    return KeyboardTeleop(_task_config(os.environ.get("COMPLIANTVLA_TELEOP_TASK")))
+    return KeyboardTeleop(task_config(os.environ.get("COMPLIANTVLA_TELEOP_TASK")))
 
 
 def spacemouse() -> SpaceMouseTeleop:
     """``--policy compliantvla.policies.teleop:spacemouse`` (``run``): the SpaceMouse source."""
-    return SpaceMouseTeleop(_task_config(os.environ.get("COMPLIANTVLA_TELEOP_TASK")))
+    return SpaceMouseTeleop(task_config(os.environ.get("COMPLIANTVLA_TELEOP_TASK")))
