@@ -43,7 +43,7 @@ PY=${PYTHON:-$(command -v python3.11 || command -v python3)}
 "$PY" -c 'import sys; assert sys.version_info[:2] == (3, 11), f"need Python 3.11, got {sys.version}"'
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[mujoco,openpi,vlm,franka,cameras,video,teleop,dev]"
+.venv/bin/python -m pip install -q -e ".[mujoco,openpi,vlm,franka,cameras,video,teleop,fast,dev]"
 if [ "$CORE" = 0 ]; then
   # ManiSkill3 for T1/T2 (the `maniskill` extra; sapien 3.0.3, mplib, pin; keeps mujoco==3.17.0).
   # torch first, pinned to the CPU build: a bare dependency on torch pulls a multi-GB CUDA build.

@@ -43,10 +43,17 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from compliantvla import impedance as imp
+from compliantvla import kernels
 from compliantvla.coach.base import Advice, Coach, CoachInput, Phase
 from compliantvla.coach.rules import RuleCoach
 from compliantvla.coach.runner import CoachRunner
-from compliantvla.controller import ROTATION_TOLERANCE, ControllerConfig, Gains, ImpedanceController
+from compliantvla.controller import (
+    LAMBDA_REGULARISATION,
+    ROTATION_TOLERANCE,
+    ControllerConfig,
+    Gains,
+    ImpedanceController,
+)
 from compliantvla.formats import (
     ALPHA_MODES,
     ORIENTATION_DAMPING_MODES,
@@ -253,6 +260,159 @@ class Adaptor:
         self._force_peak_sq = 0.0
         self._force_lp = np.zeros(3)
         self._force_lp_coef = imp.FirstOrderFilter.coefficient_for(0.02, cfg.physics_period_s)
+        # the compiled tick (kernels.py) where numba is installed and the config is one it covers
+        self.compiled = (
+            kernels.use_compiled() and kernels.compiled_tick_supported(cfg) and self._valid_alpha()
+        )
+        if self.compiled:
+            self._init_compiled()
+
+    def _valid_alpha(self) -> bool:
+        """Whether alpha's parameters are valid (else the reference tick raises alpha_force's error)."""
+        cfg = self.config
+        try:
+            imp.alpha_force(np.zeros(3), self._soft_threshold_n, cfg.force_limit_n, cfg.alpha_min)
+        except ValueError:
+            return False
+        return True
+
+    # --- the compiled tick's memory (kernels.adaptor_tick) --------------------------------------
+
+    def _init_compiled(self) -> None:
+        cfg, c = self.config, self.controller
+        ccfg = cfg.controller
+        p = np.zeros(kernels.N_PARAMS)
+        p[kernels.P_FORCE_LP_COEF] = self._force_lp_coef
+        p[kernels.P_SOFT_N] = self._soft_threshold_n
+        p[kernels.P_LIMIT_N] = cfg.force_limit_n
+        p[kernels.P_ALPHA_MIN] = cfg.alpha_min
+        p[kernels.P_ALPHA_NORM] = cfg.alpha_mode == "norm"
+        p[kernels.P_ALPHA_RECOVER] = self._alpha_recover
+        p[kernels.P_FILTER_COEF] = self._k_filter.coefficient
+        p[kernels.P_FAST_DOWN] = cfg.fast_gain_decrease
+        p[kernels.P_ONSET_SQ] = cfg.contact_onset_force_n**2
+        p[kernels.P_HOLD_S] = cfg.contact_hold_s
+        p[kernels.P_REF_MASS] = kernels.none_as_nan(cfg.reference_mass_kg)
+        p[kernels.P_SCALE_IN_CONTACT] = cfg.scale_in_contact
+        p[kernels.P_MAX_SCALE] = cfg.max_stiffness_scale
+        p[kernels.P_K_MIN] = cfg.limits.stiffness_min_n_per_m
+        p[kernels.P_TANK] = cfg.energy_tank
+        p[kernels.P_TANK_MIN_J] = cfg.tank_min_j
+        p[kernels.P_TANK_MAX_J] = cfg.tank_max_j
+        p[kernels.P_TANK_EFF] = cfg.tank_efficiency
+        p[kernels.P_FIXED_MASS] = kernels.none_as_nan(cfg.fixed_effective_mass_kg)
+        p[kernels.P_ZETA] = cfg.zeta
+        p[kernels.P_ROT_K_MIN] = cfg.limits.rot_stiffness_min_nm_per_rad
+        p[kernels.P_ROT_K_MAX] = cfg.limits.rot_stiffness_max_nm_per_rad
+        p[kernels.P_BY_INERTIA] = self._rot_by_inertia
+        p[kernels.P_ORIENTATION_RATIO] = cfg.orientation_ratio
+        p[kernels.P_REF_INERTIA] = kernels.none_as_nan(self._ref_inertia_kg_m2)
+        p[kernels.P_MAX_ROT_SCALE] = cfg.max_rotation_scale
+        p[kernels.P_ROT_DAMPING_MODE] = kernels.ROT_DAMPING_MODES[cfg.orientation_damping]
+        p[kernels.P_PERIOD_S] = cfg.physics_period_s
+        p[kernels.P_ROT_ZETA] = self._rot_zeta
+        p[kernels.P_ROT_MAX_RATIO] = cfg.orientation_damping_max_ratio
+        p[kernels.P_MIN_INERTIA] = ccfg.min_effective_inertia
+        p[kernels.P_MAX_INERTIA] = ccfg.max_effective_inertia
+        p[kernels.P_MAX_MASS_TRACE] = c.n * ccfg.max_joint_inertia_kg_m2
+        p[kernels.P_REG] = LAMBDA_REGULARISATION
+        p[kernels.P_NS_K] = ccfg.nullspace_stiffness_nm_per_rad
+        p[kernels.P_NS_D] = ccfg.nullspace_damping_nms_per_rad
+        p[kernels.P_NS_DAMP_NULL] = ccfg.nullspace_damp_null_velocity
+        p[kernels.P_MAX_POS_ERR] = kernels.none_as_nan(ccfg.max_position_error_m)
+        p[kernels.P_MAX_ORI_ERR] = kernels.none_as_nan(ccfg.max_orientation_error_rad)
+        p[kernels.P_RATE_LIMIT] = ccfg.torque_rate_limit_nm_per_tick
+        self._kp = p
+        self._kscal = np.zeros(kernels.N_SCALARS)
+        self._kvec = np.zeros((9, 3))
+        self._kctl = np.zeros((7, c.n))
+        self._klam = np.eye(6)
+        self._kminv = np.zeros((c.n, 6))
+        self._kmass = np.eye(c.n)
+        self._kwork = np.empty((c.n, c.n))
+        self._kperm = np.empty(c.n, dtype=np.int64)
+        self._ktau = np.zeros(c.n)
+        self._ksynced = False
+        # adaptor_tick's arguments after the state's and the targets: fixed arrays, bound once
+        self._kargs = (
+            p,
+            self._kscal,
+            self._kvec,
+            self._kctl,
+            c._centre,
+            c._inv_half,
+            self._kminv,
+            self._klam,
+            self._kmass,
+            self._kwork,
+            self._kperm,
+            self._ktau,
+        )
+
+    def _sync_compiled(self) -> None:
+        """Move the tick's read-outs (alpha, K final, the gains, the controller's memory) into the
+        compiled tick's buffers, values kept, and point the attributes at them: the kernel updates
+        them in place. Runs after anything that reassigned them (reset, a reference tick)."""
+        v, ctl, c, g = self._kvec, self._kctl, self.controller, self.gains
+        rows = (
+            self._force_lp,
+            self._force_peak,
+            self.alpha,
+            self._k_filter.value,
+            self.k_final,
+            g.stiffness_n_per_m,
+            g.damping_ns_per_m,
+            g.rot_stiffness_nm_per_rad,
+            g.rot_damping_nms_per_rad,
+        )
+        for i, row in enumerate(rows):
+            v[i] = row
+        self._force_lp, self._force_peak, self.alpha, self._k_filter.value, self.k_final = v[:5]
+        g.stiffness_n_per_m, g.damping_ns_per_m, g.rot_stiffness_nm_per_rad, g.rot_damping_nms_per_rad = v[5:]
+        ctl[0], ctl[1], ctl[2], ctl[6] = c._tau_prev, c.q_nominal, c._gravity_good, c.torque_limit
+        ctl[3, :6], ctl[4, :6], ctl[5, :6] = c.last_error, c.last_twist, c._m_eff
+        c._tau_prev, c.q_nominal, c._gravity_good = ctl[0], ctl[1], ctl[2]
+        c.last_error, c.last_twist, c._m_eff = ctl[3, :6], ctl[4, :6], ctl[5, :6]
+        self.m_eff = c._m_eff
+        self._klam[:] = c.last_lambda
+        self._kminv[:] = c._minv_jt
+        self._kmass[:] = c._mass_good
+        c.last_lambda, c._minv_jt, c._mass_good = self._klam, self._kminv, self._kmass
+        self._ksynced = True
+
+    def _tick_compiled(self, state: RobotState) -> np.ndarray | None:
+        """``kernels.adaptor_tick``; None where it committed nothing (the reference tick then runs)."""
+        if not self._ksynced:
+            self._sync_compiled()
+        sc, c = self._kscal, self.controller
+        sc[kernels.S_TANK_J] = self.tank.energy_j
+        sc[kernels.S_PEAK_SQ] = self._force_peak_sq
+        sc[kernels.S_LAST_CONTACT_S] = self._last_contact_s
+        status = kernels.adaptor_tick(
+            state.q_rad,
+            state.dq_rad_per_s,
+            state.tcp_pos_base_m,
+            state.tcp_rot_base,
+            state.jac_base,
+            state.mass_matrix,
+            state.coriolis_nm,
+            state.gravity_nm,
+            state.wrench_base_n,
+            float(state.time_s),
+            self._k_coach,
+            self.target_pos_base_m,
+            self.target_rot_base,
+            *self._kargs,
+        )
+        if status != kernels.STATUS_OK:
+            return None
+        self.tank.energy_j = float(sc[kernels.S_TANK_J])
+        self._force_peak_sq = float(sc[kernels.S_PEAK_SQ])
+        self._last_contact_s = float(sc[kernels.S_LAST_CONTACT_S])
+        self.touching = bool(sc[kernels.S_TOUCHING])
+        self.in_contact = bool(sc[kernels.S_IN_CONTACT])
+        c.reading_ok = c._dynamics_ok = c._have_mass_good = True
+        return self._ktau.copy()
 
     def _new_tank(self) -> imp.EnergyTank:
         c = self.config
@@ -286,6 +446,7 @@ class Adaptor:
         self._force_lp[:] = 0.0
         self.in_contact = False
         self._last_contact_s = -np.inf
+        self._ksynced = False  # the compiled tick's buffers take the values set here
 
     def set_action(self, state: RobotState, action: np.ndarray) -> None:
         """One action row -> Cartesian target relative to the current TCP pose (robosuite OSC convention)."""
@@ -349,6 +510,9 @@ class Adaptor:
         The owner of the sensor (the protocol loop, a robot's camera thread) reads the gap along
         each and hands them back with ``set_proximity``; the tick never waits for a reading.
         """
+        cfg = self.config.approach
+        if not (cfg.enabled and cfg.gate == "proximity"):  # no sensor reading asked: skip J dq
+            return None
         return self.approach.proximity_directions(state.jac_base[:3] @ state.dq_rad_per_s, state.time_s)
 
     def set_proximity(self, gaps_m: np.ndarray, directions: np.ndarray, time_s: float) -> None:
@@ -362,7 +526,19 @@ class Adaptor:
     # --- the 1 kHz tick ------------------------------------------------------------------------
 
     def tick(self, state: RobotState) -> np.ndarray:
-        """Joint torques for this physics tick. Pure computation: no I/O, no locks, no waiting."""
+        """Joint torques for this physics tick. Pure computation: no I/O, no locks, no waiting.
+
+        The compiled kernel (``kernels.adaptor_tick``) where ``compiled``; the reference
+        (``tick_reference``) on the ticks it declines (a fault, a pending posture target)."""
+        if self.compiled and not self.controller._q_nominal_pending:
+            tau = self._tick_compiled(state)
+            if tau is not None:
+                return tau
+            self._ksynced = False  # the reference tick reassigns what the kernel updates in place
+        return self.tick_reference(state)
+
+    def tick_reference(self, state: RobotState) -> np.ndarray:
+        """``tick`` in readable numpy: the definition the compiled kernel is held to."""
         cfg = self.config
         f = state.wrench_base_n
         if abs(f[0]) + abs(f[1]) + abs(f[2]) < 1e9:  # skip non-finite samples (NaN compares False)

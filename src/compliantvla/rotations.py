@@ -22,6 +22,7 @@ import numpy as np
 
 __all__ = [
     "axis_angle_to_mat",
+    "cross3",
     "mat_to_quat",
     "mat_to_rotvec",
     "orientation_error",
@@ -33,6 +34,15 @@ __all__ = [
     "rotvec_to_xyz_euler",
     "skew",
 ]
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross(a, b)`` of two 3-vectors, bit for bit (the same products and differences), at a
+    small fraction of its cost: ``np.cross`` spends ~50 us in axis handling on a 2-core box, more
+    than a whole MuJoCo step, and the wrench read calls it at every physics tick."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
 
 
 def skew(v: np.ndarray) -> np.ndarray:

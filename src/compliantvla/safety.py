@@ -11,6 +11,7 @@ violations and is counted in ``invalid_samples`` so a broken sensor is visible i
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,7 +51,7 @@ class ForceMonitor:
         """Feed one sample (first three entries = Fx, Fy, Fz). Returns True once the verdict trips."""
         fx, fy, fz = abs(float(force_n[0])), abs(float(force_n[1])), abs(float(force_n[2]))
         self.samples += 1
-        if not (np.isfinite(fx) and np.isfinite(fy) and np.isfinite(fz)):
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):  # np.isfinite: 1 us each
             self.invalid_samples += 1
             self.run_length = 0
             return self.tripped

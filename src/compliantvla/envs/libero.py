@@ -60,7 +60,7 @@ import numpy as np
 
 from compliantvla.envs.proximity import MujocoProximity, subtree_body_ids
 from compliantvla.formats import ImpedanceRange, Observation, RobotState, TaskSpec
-from compliantvla.rotations import quat_xyzw_to_axis_angle
+from compliantvla.rotations import cross3, quat_xyzw_to_axis_angle
 
 SETTLE_STEPS = 10
 NOOP_ACTION = np.array([0.0] * 6 + [-1.0])
@@ -306,7 +306,7 @@ class LiberoEnv:
         weight = self._payload_mass_kg * self._gravity
         com_offset = d.subtree_com[self._ft_body] - d.site_xpos[self._ft]
         out[:3] = -(f_parent + weight)
-        out[3:] = -(t_parent + np.cross(com_offset, weight))
+        out[3:] = -(t_parent + cross3(com_offset, weight))
         return out
 
     def apply(self, torque_nm: np.ndarray, gripper: float) -> None:

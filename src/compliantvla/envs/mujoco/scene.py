@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from compliantvla import kernels
 from compliantvla.controller import Gains, ImpedanceController
 from compliantvla.envs.mujoco.robot import (
     ARM_JOINTS,
@@ -28,7 +29,7 @@ from compliantvla.envs.mujoco.robot import (
 )
 from compliantvla.envs.proximity import MujocoProximity, subtree_body_ids
 from compliantvla.formats import Observation, RobotState, TaskSpec, row_to_target
-from compliantvla.rotations import mat_to_rotvec
+from compliantvla.rotations import cross3, mat_to_rotvec
 
 TABLE_TOP_Z_M = 0.0
 IMAGE_SIZE_PX = 224
@@ -100,6 +101,25 @@ class FrankaScene:
         self._jacr = np.zeros((3, m.nv))
         self._mfull = np.zeros((m.nv, m.nv))
         self._state = RobotState.zeros(7)
+        # the compiled state read (kernels.scene_state): the MjData arrays it reads, held once (they
+        # view MjData's buffers, which live as long as self.data), and what it indexes them with
+        self._compiled_state = kernels.use_compiled()
+        d = self.data
+        self._ctrl = d.ctrl
+        self._state_arrays = (
+            d.qpos,
+            d.qvel,
+            d.qfrc_bias,
+            d.site_xpos,
+            d.site_xmat,
+            d.sensordata,
+            d.subtree_com,
+        )
+        self._state_ids = np.array(
+            [self._tcp, self._ft, self._hand, self._force_adr, self._torque_adr, *self._finger_qpos],
+            dtype=np.int64,
+        )
+        self._weight_n = self._payload_mass_kg * self._gravity
         self._render_enabled = render
         self._renderer: mujoco.Renderer | None = None
         self._scene_option = mujoco.MjvOption()
@@ -209,6 +229,37 @@ class FrankaScene:
     # --- tick interface (adaptor path) ---------------------------------------------------------
 
     def robot_state(self) -> RobotState:
+        """The arm's state now (the one ``RobotState`` this env owns, refilled in place)."""
+        if self._compiled_state:
+            return self._robot_state_compiled()
+        return self.robot_state_reference()
+
+    def _robot_state_compiled(self) -> RobotState:
+        m, d, s = self.model, self.data, self._state
+        mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self._tcp)
+        mujoco.mj_fullM(m, d, self._mfull)
+        s.gripper_opening_m = kernels.scene_state(
+            *self._state_arrays,
+            self._jacp,
+            self._jacr,
+            self._mfull,
+            self._state_ids,
+            self._weight_n,
+            s.q_rad,
+            s.dq_rad_per_s,
+            s.tcp_pos_base_m,
+            s.tcp_rot_base,
+            s.jac_base,
+            s.mass_matrix,
+            s.coriolis_nm,
+            s.gravity_nm,
+            s.wrench_base_n,
+        )
+        s.time_s = float(d.time)
+        return s
+
+    def robot_state_reference(self) -> RobotState:
+        """``robot_state`` in readable numpy: the definition ``kernels.scene_state`` is held to."""
         m, d, s = self.model, self.data, self._state
         s.q_rad[:] = d.qpos[:7]
         s.dq_rad_per_s[:] = d.qvel[:7]
@@ -240,13 +291,15 @@ class FrankaScene:
         weight = self._payload_mass_kg * self._gravity  # (0, 0, -m g)
         com_offset = d.subtree_com[self._hand] - d.site_xpos[self._ft]
         out[:3] = -(f_parent + weight)
-        out[3:] = -(t_parent + np.cross(com_offset, weight))
+        out[3:] = -(t_parent + cross3(com_offset, weight))
 
     def apply(self, torque_nm: np.ndarray, gripper: float) -> None:
-        self.data.ctrl[:7] = torque_nm
-        self._gripper_cmd = float(np.clip(gripper, -1.0, 1.0))
+        ctrl = self._ctrl
+        ctrl[:7] = torque_nm
+        # np.clip's value for a scalar (NaN stays NaN) at a tenth of its cost: this runs every tick
+        self._gripper_cmd = min(max(float(gripper), -1.0), 1.0)
         # Hand actuator: 255 = open .. 0 = closed; action -1 open .. +1 closed.
-        self.data.ctrl[7] = GRIPPER_OPEN_CTRL * 0.5 * (1.0 - self._gripper_cmd)
+        ctrl[7] = GRIPPER_OPEN_CTRL * 0.5 * (1.0 - self._gripper_cmd)
 
     def tick(self) -> None:
         mujoco.mj_step2(self.model, self.data)
