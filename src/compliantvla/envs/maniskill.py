@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 
 from compliantvla.formats import ImpedanceRange, Observation, RobotState, TaskSpec, row_deltas
-from compliantvla.rotations import mat_to_rotvec, rotvec_to_xyz_euler
+from compliantvla.rotations import cross3, mat_to_rotvec, rotvec_to_xyz_euler
 
 # SAPIEN's pinocchio wrapper (mass matrix, Coriolis: called every tick) and ManiSkill's agent emit
 # numpy-2 / pinocchio deprecation warnings on every call: ~150 per env step, which costs time.
@@ -173,6 +173,60 @@ def _check_assets(tdef: ManiSkillTaskDef) -> None:
         )
 
 
+class PinocchioReads:
+    """What ``robot_state`` asks of SAPIEN's ``PinocchioModel`` (``sapien/wrapper/pinocchio_model.py``):
+    the same pinocchio calls on the same arguments with the wrapper's per-call work done once per
+    episode (its joint-order conversion, a Python loop over the joints four times a tick; the TCP
+    frame's lookups and constant action matrix; the joint reordering where the order is already
+    pinocchio's), 190 -> ~70 us a tick on a 2-core box.
+
+    One difference, on purpose: the TCP pose is pinocchio's double-precision ``SE3``; the wrapper
+    round-trips it through a ``sapien.Pose``, which stores float32 (up to 7e-8 m and rad off, and
+    30 us). Jacobian, mass matrix and Coriolis matrix are the wrapper's bit for bit.
+    ``of`` returns None where the model has a joint that is not 1-dof (the wrapper then runs).
+    """
+
+    def __init__(self, model: Any, tcp_index: int) -> None:
+        import pinocchio
+
+        self._pin = pinocchio
+        self.model, self.data = model.model, model.data
+        self._qidx = np.asarray(model.QIDX, dtype=np.int64)  # q_s2p for 1-dof joints: a scatter
+        self._nq = int(model.model.nq)
+        s2p, p2s = np.asarray(model.index_s2p), np.asarray(model.index_p2s)
+        identity = np.arange(len(s2p))
+        self._s2p = None if np.array_equal(s2p, identity) else s2p  # None: no reordering to do
+        self._p2s = None if np.array_equal(p2s, identity) else p2s
+        frame = int(model.link_id_to_frame_index[tcp_index])
+        self._joint = model.model.frames[frame].parent
+        self._link2joint = model.model.frames[frame].placement
+        self._joint_from_link = self._link2joint.toActionMatrixInverse()
+
+    @classmethod
+    def of(cls, model: Any, tcp_index: int) -> PinocchioReads | None:
+        if not (np.all(np.asarray(model.NQ) == 1) and np.all(np.asarray(model.NV) == 1)):
+            return None
+        return cls(model, tcp_index)
+
+    def state(self, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(the TCP's 4x4 pose in the base frame, its local Jacobian, M, the Coriolis matrix), as
+        ``compute_forward_kinematics`` + ``get_link_pose(tcp)``, ``compute_single_link_local_jacobian``,
+        ``compute_generalized_mass_matrix`` and ``compute_coriolis_matrix`` give them, called in
+        that order (each overwrites pinocchio's data)."""
+        pin, model, data = self._pin, self.model, self.data
+        q = np.zeros(self._nq)  # q_s2p: the joints' entries, zeros elsewhere (pinocchio reads it)
+        q[self._qidx] = qpos[: len(self._qidx)]
+        pin.forwardKinematics(model, data, q)
+        t = (data.oMi[self._joint] * self._link2joint).homogeneous
+        jac = self._joint_from_link @ pin.computeJointJacobian(model, data, q, self._joint)
+        mass = pin.crba(model, data, q)
+        cor = pin.computeCoriolisMatrix(model, data, q, qvel if self._p2s is None else qvel[self._p2s])
+        s2p = self._s2p
+        if s2p is None:
+            return t, jac, mass, cor
+        return t, jac[:, s2p], mass[s2p, :][:, s2p], cor[s2p, :][:, s2p]
+
+
 def _pose_np(pose: Any) -> tuple[np.ndarray, np.ndarray]:
     """A (batched, size 1) ManiSkill Pose -> (position (3,), rotation (3, 3)), float64."""
     t = pose.to_transformation_matrix()[0].detach().cpu().numpy().astype(np.float64)
@@ -253,6 +307,7 @@ class ManiSkillEnv:
         self._pin = robot.create_pinocchio_model()  # rebuilt per reset: T1 reconfigures its scene
         names = [link.name for link in robot.links]
         self._tcp_idx = names.index("panda_hand_tcp")
+        self._pin_reads = PinocchioReads.of(self._pin, self._tcp_idx)
         self._hand_idx = names.index("panda_hand")
         self._hand_ids = {robot.links_map[n]._objs[0].entity.per_scene_id for n in HAND_LINKS}
         self._lf_id = robot.links_map["panda_leftfinger"]._objs[0].entity.per_scene_id
@@ -345,19 +400,25 @@ class ManiSkillEnv:
         art = self._art
         qpos = np.asarray(art.get_qpos(), dtype=np.float64)
         qvel = np.asarray(art.get_qvel(), dtype=np.float64)
-        pin = self._pin
-        pin.compute_forward_kinematics(qpos)
-        t = pin.get_link_pose(self._tcp_idx).to_transformation_matrix()
+        reads = self._pin_reads
+        if reads is not None:  # the same pinocchio calls, their per-call conversions done once
+            t, jac_local, mass, coriolis = reads.state(qpos, qvel)
+        else:
+            pin = self._pin
+            pin.compute_forward_kinematics(qpos)
+            t = pin.get_link_pose(self._tcp_idx).to_transformation_matrix()
+            jac_local = pin.compute_single_link_local_jacobian(qpos, self._tcp_idx)
+            mass = pin.compute_generalized_mass_matrix(qpos)
+            coriolis = pin.compute_coriolis_matrix(qpos, qvel)
         rot = t[:3, :3]
         s.q_rad[:] = qpos[:ARM_DOF]
         s.dq_rad_per_s[:] = qvel[:ARM_DOF]
         s.tcp_pos_base_m[:] = t[:3, 3]
         s.tcp_rot_base[:] = rot
-        jac_local = pin.compute_single_link_local_jacobian(qpos, self._tcp_idx)
         s.jac_base[:3] = rot @ jac_local[:3, :ARM_DOF]
         s.jac_base[3:] = rot @ jac_local[3:, :ARM_DOF]
-        s.mass_matrix[:] = pin.compute_generalized_mass_matrix(qpos)[:ARM_DOF, :ARM_DOF]
-        s.coriolis_nm[:] = (pin.compute_coriolis_matrix(qpos, qvel) @ qvel)[:ARM_DOF]
+        s.mass_matrix[:] = mass[:ARM_DOF, :ARM_DOF]
+        s.coriolis_nm[:] = (coriolis @ qvel)[:ARM_DOF]
         # ManiSkill disables gravity on the robot's links; a pinched object's weight is compensated
         # as a Franka compensates the payload set with setLoad (J_com^T m g at its centre of mass)
         s.gravity_nm[:] = 0.0
@@ -429,7 +490,7 @@ class ManiSkillEnv:
             for pt in c.points:
                 imp = sign * np.asarray(pt.impulse, dtype=np.float64)
                 f += imp
-                tq += np.cross(np.asarray(pt.position, dtype=np.float64) - self._hand_world_p, imp)
+                tq += cross3(np.asarray(pt.position, dtype=np.float64) - self._hand_world_p, imp)
         rt = self._base_r.T
         self._wrench[:3] = rt @ f / self._dt_s
         self._wrench[3:] = rt @ tq / self._dt_s
