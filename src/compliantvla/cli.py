@@ -952,10 +952,24 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    """Measure the 1 kHz path against its baselines (bench.py); ``--json``: the figures as JSON."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    from compliantvla.bench import run_tick_benchmark
+    from compliantvla.bench import FIGURE_NAMES, format_table, run_bench
 
-    run_tick_benchmark(ticks=args.ticks)
+    only = None
+    if args.only:
+        only = [n.strip() for n in args.only.split(",") if n.strip()]
+        unknown = sorted(set(only) - set(FIGURE_NAMES))
+        if unknown:
+            raise UserError(f"--only {','.join(unknown)}: unknown; expected any of {', '.join(FIGURE_NAMES)}")
+    log = None if args.json else (lambda line: print(line, file=sys.stderr, flush=True))
+    figs, info = run_bench(only=only, ticks=args.ticks, quick=args.quick, log=log)
+    if args.json:
+        print(json.dumps([f.as_json() for f in figs], indent=1))
+    else:
+        print(format_table(figs))
+        for line in info:
+            print(line)
     return 0
 
 
@@ -1141,8 +1155,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_robot_sim_parser(sub, common)
     add_record_parser(sub, common)  # `record`: LeRobot demonstrations (cli_record.py)
 
-    p = sub.add_parser("bench", help="VIC tick vs. mj_step timing on the R2 scene", parents=[common])
-    p.add_argument("--ticks", type=_positive_int, default=5000)
+    p = sub.add_parser(
+        "bench",
+        help="the 1 kHz path's cost: each figure against its baseline, measured in one run (bench.py)",
+        parents=[common],
+    )
+    p.add_argument("--ticks", type=_positive_int, default=5000, help="R2 ticks for the tick figures")
+    p.add_argument("--json", action="store_true", help="print the figures as a JSON list")
+    p.add_argument("--only", default=None, help="comma-separated figure names (default: all)")
+    p.add_argument("--quick", action="store_true", help="fewer samples: a smoke run, not figures to publish")
     p.set_defaults(func=cmd_bench)
     return ap
 
