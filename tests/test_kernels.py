@@ -2,7 +2,8 @@
 
 Each test runs two adaptors side by side on the same sequence of states, one on the compiled tick
 and one on the reference (``Adaptor.tick_reference``), and holds every output and every piece of
-memory to 1e-9 (relative to each array's largest entry): torques, gains, alpha, the tank, the controller's
+memory to 1e-9 (relative to each array's largest entry; more only where the solve is worse
+conditioned than a Panda's ever is, ``_tolerance``): torques, gains, alpha, the tank, the controller's
 error, twist, Lambda, Jbar's factor, its fault counts. The states are random, with singular and
 near-singular Jacobians, ill-conditioned and broken mass matrices, NaN and huge readings mixed in.
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 import copy
 import subprocess
 import sys
+import zlib
 from dataclasses import replace
 
 import numpy as np
@@ -87,24 +89,39 @@ def _pair(config: AdaptorConfig, rng: np.random.Generator) -> tuple[Adaptor, Ada
     return fast, ref, s0
 
 
-def _close(a, b, what: str) -> None:
+def _tolerance(s: RobotState) -> float:
+    """1e-9, or more where the solve is ill-conditioned: two backward-stable solvers (LAPACK's
+    blocked LU in numpy, the kernel's unblocked one) round differently by up to about
+    eps * cond(M) * cond(J M^-1 J^T) (1e-9 holds up to 1e10; the Panda's M: cond 9-460, its
+    Lambda^-1 < 1e7 away from singularities); the readings are the same, not their last digits."""
+    try:
+        a = s.jac_base @ np.linalg.solve(s.mass_matrix, s.jac_base.T) + 1e-6 * np.eye(6)
+        kappa = float(np.linalg.cond(s.mass_matrix) * np.linalg.cond(a))
+    except np.linalg.LinAlgError:
+        return 1e-9
+    return 1e-9 * max(1.0, kappa / 1e10) if np.isfinite(kappa) else 1e-9
+
+
+def _close(a, b, what: str, tol: float = 1e-9) -> None:
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     # normwise: relative to the array's largest entry (a near-singular Lambda holds 5e5 beside 1,
     # whose last digits no algorithm fixes), 1 at least
     finite = b[np.isfinite(b)]
     scale = max(1.0, float(np.abs(finite).max())) if finite.size else 1.0
     err = np.where(np.isnan(a) & np.isnan(b), 0.0, np.abs(a - b) / scale)
-    assert np.all(err <= 1e-9), f"{what}: compiled {a} vs reference {b} (relative error {np.nanmax(err):.3g})"
+    assert np.all(err <= tol), f"{what}: compiled {a} vs reference {b} (relative error {np.nanmax(err):.3g})"
 
 
-def _compare(fast: Adaptor, ref: Adaptor, tau_f: np.ndarray, tau_r: np.ndarray, tick: int) -> None:
+def _compare(
+    fast: Adaptor, ref: Adaptor, tau_f: np.ndarray, tau_r: np.ndarray, tick: int, tol: float = 1e-9
+) -> None:
     at = f"tick {tick}"
-    _close(tau_f, tau_r, f"{at} tau")
+    _close(tau_f, tau_r, f"{at} tau", tol)
     for name in ("alpha", "k_final", "m_eff", "filtered_stiffness_n_per_m", "_force_lp", "_force_peak"):
-        _close(getattr(fast, name), getattr(ref, name), f"{at} {name}")
+        _close(getattr(fast, name), getattr(ref, name), f"{at} {name}", tol)
     for name in vars(ref.gains):
-        _close(getattr(fast.gains, name), getattr(ref.gains, name), f"{at} gains.{name}")
-    _close(fast.tank.energy_j, ref.tank.energy_j, f"{at} tank")
+        _close(getattr(fast.gains, name), getattr(ref.gains, name), f"{at} gains.{name}", tol)
+    _close(fast.tank.energy_j, ref.tank.energy_j, f"{at} tank", tol)
     _close(fast._force_peak_sq, ref._force_peak_sq, f"{at} force peak")
     assert (fast.touching, fast.in_contact) == (ref.touching, ref.in_contact), at
     cf, cr = fast.controller, ref.controller
@@ -117,7 +134,7 @@ def _compare(fast: Adaptor, ref: Adaptor, tau_f: np.ndarray, tau_r: np.ndarray, 
         "_gravity_good",
         "q_nominal",
     ):
-        _close(getattr(cf, name), getattr(cr, name), f"{at} controller.{name}")
+        _close(getattr(cf, name), getattr(cr, name), f"{at} controller.{name}", tol)
     assert cf.fault_counts == cr.fault_counts, at
     assert (cf.reading_ok, cf.nonfinite_events, cf.last_fault) == (
         cr.reading_ok,
@@ -153,9 +170,10 @@ CONFIGS = {
 }
 
 
+@pytest.mark.parametrize("seed", range(3))
 @pytest.mark.parametrize("name", list(CONFIGS))
-def test_compiled_tick_matches_the_reference_on_random_states(name: str) -> None:
-    rng = np.random.default_rng(abs(hash(name)) % 2**32)
+def test_compiled_tick_matches_the_reference_on_random_states(name: str, seed: int) -> None:
+    rng = np.random.default_rng(zlib.crc32(name.encode()) + seed)
     fast, ref, _ = _pair(CONFIGS[name], rng)
     kinds = ["normal"] * 6 + [
         "singular_jacobian",
@@ -173,7 +191,7 @@ def test_compiled_tick_matches_the_reference_on_random_states(name: str) -> None
         s = _state(rng, 0.001 * (tick + 1), kinds[tick % len(kinds)])
         tau_f = fast.tick(copy.deepcopy(s))
         tau_r = ref.tick(copy.deepcopy(s))
-        _compare(fast, ref, tau_f, tau_r, tick)
+        _compare(fast, ref, tau_f, tau_r, tick, _tolerance(s))
 
 
 @pytest.mark.parametrize(

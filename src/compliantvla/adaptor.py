@@ -331,6 +331,7 @@ class Adaptor:
         self._kmass = np.eye(c.n)
         self._kwork = np.empty((c.n, c.n))
         self._kperm = np.empty(c.n, dtype=np.int64)
+        self._kscratch = np.empty(kernels.SCRATCH_SIZE)
         self._ktau = np.zeros(c.n)
         self._ksynced = False
         # adaptor_tick's arguments after the state's and the targets: fixed arrays, bound once
@@ -346,6 +347,7 @@ class Adaptor:
             self._kmass,
             self._kwork,
             self._kperm,
+            self._kscratch,
             self._ktau,
         )
 

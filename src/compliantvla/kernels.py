@@ -40,6 +40,7 @@ __all__ = [
     "HAVE_NUMBA",
     "KERNELS_ENV",
     "KERNEL_MODES",
+    "SCRATCH_SIZE",
     "STATUS_BAD_MASS",
     "STATUS_BAD_READING",
     "STATUS_BAD_TORQUE",
@@ -238,6 +239,17 @@ def _orientation_error(rd: np.ndarray, r: np.ndarray, out: np.ndarray) -> None:
 
 # --- the adaptor's tick ---------------------------------------------------------------------------
 
+# adaptor_tick's scratch: 9 blocks of at most 16 x 7 floats, carved as views (no allocation per tick)
+SCRATCH_BLOCK = 16 * 7
+SCRATCH_SIZE = 9 * SCRATCH_BLOCK
+
+
+@_njit
+def _take(scratch: np.ndarray, block: int, rows: int, cols: int) -> np.ndarray:
+    """Block ``block`` of ``scratch`` as a (rows, cols) view."""
+    start = block * SCRATCH_BLOCK
+    return scratch[start : start + rows * cols].reshape((rows, cols))
+
 
 @_njit
 def adaptor_tick(
@@ -265,6 +277,7 @@ def adaptor_tick(
     mass_good: np.ndarray,
     work: np.ndarray,
     perm: np.ndarray,
+    scratch: np.ndarray,
     tau_out: np.ndarray,
 ) -> int:
     """One adaptor tick (``Adaptor.tick`` with motion and approach off). Returns a ``STATUS_*``.
@@ -273,18 +286,19 @@ def adaptor_tick(
     ``scal`` (``S_*``); ``vec`` (9, 3): force low-pass, force peak, alpha, filtered K, K final,
     then the gains K, D, K_o, D_o; ``ctl`` (7, 7): tau_prev, q_nominal, gravity_good, last error
     (6), last twist (6), M_eff (6), torque limits (7); ``minv_jt`` (7, 6), ``lam`` (6, 6), ``mass_good``
-    (7, 7). ``work`` (7, 7) and ``perm`` (7,) are scratch. ``p``: the parameters (``P_*``).
+    (7, 7). ``work`` (7, 7), ``perm`` (7,) and ``scratch`` (``SCRATCH_SIZE``,) are scratch (the
+    tick allocates nothing). ``p``: the parameters (``P_*``).
     """
     n = q.shape[0]
     # -- prepare first: nothing is committed when it fails ------------------------------------
-    jt = np.empty((n, 6))
+    jt = _take(scratch, 0, n, 6)
     for i in range(n):
         for r in range(6):
             jt[i, r] = jac[r, i]
-    mj = np.empty((n, 6))
+    mj = _take(scratch, 1, n, 6)
     if not _lu_solve(mass, jt, mj, work, perm):
         return STATUS_BAD_MASS
-    li = np.empty((6, 6))
+    li = _take(scratch, 2, 6, 6)
     for r in range(6):
         for c in range(6):
             s = 0.0
@@ -292,10 +306,11 @@ def adaptor_tick(
                 s += jac[r, k] * mj[k, c]
             li[r, c] = s
         li[r, r] += p[P_REG]
-    eye = np.zeros((6, 6))
+    eye = _take(scratch, 3, 6, 6)
+    eye[:, :] = 0.0
     for r in range(6):
         eye[r, r] = 1.0
-    lam_new = np.empty((6, 6))
+    lam_new = _take(scratch, 4, 6, 6)
     if not _lu_solve(li, eye, lam_new, work, perm):
         return STATUS_BAD_MASS
     ok = True
@@ -348,10 +363,14 @@ def adaptor_tick(
         return STATUS_BAD_READING
 
     # -- gains (Adaptor.tick), on local copies -------------------------------------------------
-    lp = vec[0].copy()
-    peak = vec[1].copy()
-    alpha = vec[2].copy()
-    k_filt = vec[3].copy()
+    small = _take(scratch, 6, 16, 3)  # the 3-vectors below, local until the commit
+    lp, peak, alpha, k_filt, mag = small[0], small[1], small[2], small[3], small[4]
+    scale, k_prop, damp, k_o, rot_max, d_o = small[5], small[6], small[7], small[8], small[9], small[10]
+    e_o = small[11]
+    lp[:] = vec[0]
+    peak[:] = vec[1]
+    alpha[:] = vec[2]
+    k_filt[:] = vec[3]
     k_final_prev = vec[4]
     peak_sq = scal[S_PEAK_SQ]
     if abs(wrench[0]) + abs(wrench[1]) + abs(wrench[2]) < 1e9:
@@ -362,7 +381,6 @@ def adaptor_tick(
             peak_sq = f_sq
             peak[:] = lp
     soft, limit, amin = p[P_SOFT_N], p[P_LIMIT_N], p[P_ALPHA_MIN]
-    mag = np.empty(3)
     if p[P_ALPHA_NORM] > 0.5:
         nrm = math.sqrt(wrench[0] * wrench[0] + wrench[1] * wrench[1] + wrench[2] * wrench[2])
         mag[:] = nrm
@@ -379,7 +397,8 @@ def adaptor_tick(
         k_filt[i] += p[P_FILTER_COEF] * (k_coach[i] - k_filt[i])
         if fast_down and k_coach[i] < k_filt[i]:
             k_filt[i] = min(k_filt[i], k_coach[i])
-    m_eff = np.empty(6)
+    six = _take(scratch, 7, 6, 6)  # the 6-vectors: M_eff, error, twist, wrench, y
+    m_eff, err, twist, w, y = six[0], six[1], six[2], six[3], six[4]
     for r in range(6):
         m_eff[r] = lam_new[r, r]
     touching = (lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]) > p[P_ONSET_SQ]
@@ -391,8 +410,7 @@ def adaptor_tick(
     if in_contact and not p[P_SCALE_IN_CONTACT] > 0.5:
         ref_mass = math.nan
     scaled = not math.isnan(ref_mass)
-    scale = np.ones(3)
-    k_prop = np.empty(3)
+    scale[:] = 1.0
     for i in range(3):
         if scaled:
             scale[i] = min(max(m_eff[i] / ref_mass, 1.0), p[P_MAX_SCALE])
@@ -413,12 +431,10 @@ def adaptor_tick(
             else:
                 k_prop[i] = k_final_prev[i]
     zeta = p[P_ZETA]
-    damp = np.empty(3)
     for i in range(3):
         mi = m_eff[i] if math.isnan(p[P_FIXED_MASS]) else p[P_FIXED_MASS]
         damp[i] = 2.0 * zeta * math.sqrt(max(k_prop[i], 0.0) * mi)
-    k_o = np.empty(3)
-    rot_max = np.full(3, p[P_ROT_K_MAX])
+    rot_max[:] = p[P_ROT_K_MAX]
     by_inertia = p[P_BY_INERTIA] > 0.5
     for i in range(3):
         if by_inertia:
@@ -432,7 +448,6 @@ def adaptor_tick(
             if scaled:
                 rot_max[i] = rot_max[i] * scale[i]
         k_o[i] = min(max(k_o[i], p[P_ROT_K_MIN]), rot_max[i])
-    d_o = np.empty(3)
     mode = p[P_ROT_DAMPING_MODE]
     rz = p[P_ROT_ZETA]
     for i in range(3):
@@ -454,10 +469,8 @@ def adaptor_tick(
         return STATUS_BAD_READING
 
     # -- the law (ImpedanceController.compute) --------------------------------------------------
-    err = np.empty(6)
     for i in range(3):
         err[i] = target_pos[i] - tcp_pos[i]
-    e_o = np.empty(3)
     _orientation_error(target_rot, tcp_rot, e_o)
     err[3:] = e_o
     if not math.isnan(p[P_MAX_POS_ERR]):
@@ -466,25 +479,23 @@ def adaptor_tick(
     if not math.isnan(p[P_MAX_ORI_ERR]):
         for i in range(3, 6):
             err[i] = min(max(err[i], -p[P_MAX_ORI_ERR]), p[P_MAX_ORI_ERR])
-    twist = np.empty(6)
     for r in range(6):
         s = 0.0
         for i in range(n):
             s += jac[r, i] * dq[i]
         twist[r] = s
-    w = np.empty(6)
     for i in range(3):
         w[i] = k_prop[i] * err[i] + damp[i] * -twist[i]
         w[3 + i] = k_o[i] * err[3 + i] + d_o[i] * -twist[3 + i]
-    jbar = np.empty((n, 6))
+    jbar = _take(scratch, 5, n, 6)
     for i in range(n):
         for c in range(6):
             s = 0.0
             for r in range(6):
                 s += mj[i, r] * lam_new[r, c]
             jbar[i, c] = s
-    tau = np.empty(n)
-    ns = np.empty(n)
+    joint = _take(scratch, 8, 2, n)
+    tau, ns = joint[0], joint[1]
     for i in range(n):
         s = 0.0
         for r in range(6):
@@ -498,7 +509,6 @@ def adaptor_tick(
         else:
             dq_ns = dq[i]
         ns[i] = p[P_NS_K] * (ctl[1, i] - q[i]) - p[P_NS_D] * dq_ns
-    y = np.empty(6)
     for r in range(6):
         s = 0.0
         for i in range(n):
@@ -606,20 +616,15 @@ def scene_state(
         out_pos[i] = site_xpos[tcp, i]
         for j in range(3):
             out_rot[i, j] = site_xmat[tcp, 3 * i + j]
-    f = np.empty(3)
-    t = np.empty(3)
-    for i in range(3):
-        r0, r1, r2 = site_xmat[ft, 3 * i], site_xmat[ft, 3 * i + 1], site_xmat[ft, 3 * i + 2]
-        f[i] = r0 * sensordata[f_adr] + r1 * sensordata[f_adr + 1] + r2 * sensordata[f_adr + 2]
-        t[i] = r0 * sensordata[t_adr] + r1 * sensordata[t_adr + 1] + r2 * sensordata[t_adr + 2]
     c0 = subtree_com[hand, 0] - site_xpos[ft, 0]
     c1 = subtree_com[hand, 1] - site_xpos[ft, 1]
     c2 = subtree_com[hand, 2] - site_xpos[ft, 2]
     w0, w1, w2 = weight[0], weight[1], weight[2]
-    out_wrench[0] = -(f[0] + w0)
-    out_wrench[1] = -(f[1] + w1)
-    out_wrench[2] = -(f[2] + w2)
-    out_wrench[3] = -(t[0] + (c1 * w2 - c2 * w1))
-    out_wrench[4] = -(t[1] + (c2 * w0 - c0 * w2))
-    out_wrench[5] = -(t[2] + (c0 * w1 - c1 * w0))
+    moment = (c1 * w2 - c2 * w1, c2 * w0 - c0 * w2, c0 * w1 - c1 * w0)  # com_offset x weight
+    for i in range(3):  # the sensor frame's readings in the base frame: R s
+        r0, r1, r2 = site_xmat[ft, 3 * i], site_xmat[ft, 3 * i + 1], site_xmat[ft, 3 * i + 2]
+        f = r0 * sensordata[f_adr] + r1 * sensordata[f_adr + 1] + r2 * sensordata[f_adr + 2]
+        t = r0 * sensordata[t_adr] + r1 * sensordata[t_adr + 1] + r2 * sensordata[t_adr + 2]
+        out_wrench[i] = -(f + weight[i])
+        out_wrench[3 + i] = -(t + moment[i])
     return qpos[fin0] + qpos[fin1]
