@@ -265,6 +265,7 @@ class Adaptor:
             kernels.use_compiled() and kernels.compiled_tick_supported(cfg) and self._valid_alpha()
         )
         if self.compiled:
+            kernels.warm_up()  # its first call's load or compile, here and not in the 1 kHz loop
             self._init_compiled()
 
     def _valid_alpha(self) -> bool:

@@ -50,6 +50,7 @@ __all__ = [
     "kernel_mode",
     "scene_state",
     "use_compiled",
+    "warm_up",
 ]
 
 KERNELS_ENV = "COMPLIANTVLA_KERNELS"
@@ -628,3 +629,23 @@ def scene_state(
         out_wrench[i] = -(f + weight[i])
         out_wrench[3 + i] = -(t + moment[i])
     return qpos[fin0] + qpos[fin1]
+
+
+def warm_up() -> None:
+    """Load (or, on a new install, compile) both kernels now, in the caller's thread, on dummy
+    arguments of the types the tick passes: the first call costs ~0.5 s (~20 s compiling), which
+    must not land in a 1 kHz loop (a robot's loop would miss hundreds of cycles). ``Adaptor`` and
+    the MuJoCo scenes call it when they choose the compiled path; later calls cost microseconds."""
+    n = 7
+    z = np.zeros
+    eye3 = np.eye(3)
+    adaptor_tick(
+        z(n), z(n), z(3), eye3, z((6, n)), np.eye(n), z(n), z(n), z(6), 0.0, z(3), z(3), eye3,
+        z(N_PARAMS), z(N_SCALARS), z((9, 3)), z((7, n)), z(200), z(200), z((n, 6)), np.eye(6),
+        np.eye(n), z((n, n)), z(n, dtype=np.int64), z(SCRATCH_SIZE), z(n),
+    )  # fmt: skip
+    scene_state(
+        z(9), z(9), z(9), z((2, 3)), z((2, 9)), z(6), z((2, 3)), z((3, 9)), z((3, 9)), z((9, 9)),
+        np.array([0, 1, 1, 0, 3, 7, 8], dtype=np.int64), z(3),
+        z(n), z(n), z(3), z((3, 3)), z((6, n)), z((n, n)), z(n), z(n), z(6),
+    )  # fmt: skip

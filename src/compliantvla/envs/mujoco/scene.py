@@ -104,6 +104,8 @@ class FrankaScene:
         # the compiled state read (kernels.scene_state): the MjData arrays it reads, held once (they
         # view MjData's buffers, which live as long as self.data), and what it indexes them with
         self._compiled_state = kernels.use_compiled()
+        if self._compiled_state:
+            kernels.warm_up()
         d = self.data
         self._ctrl = d.ctrl
         self._state_arrays = (
