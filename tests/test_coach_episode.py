@@ -227,7 +227,10 @@ def test_bad_replies_are_counted_and_never_block(tmp_path: Path, step_timer: lis
         rc = main(
             [
                 *("eval", "--tasks", "R2", "--episodes", "1", "--stages", "adaptor", "--workers", "1"),
-                *("--max-steps", "130", "--no-plots", "--out", str(out), *_coach_flags(url, 0.4)),
+                # paced at wall time: the scripted replies (a 1.5 s stall among them) then span the
+                # same part of the episode however fast the sim runs (compiled: ~4x real time)
+                *("--max-steps", "130", "--realtime", "--no-plots", "--out", str(out)),
+                *_coach_flags(url, 0.4),
             ]
         )
         wall_s = time.perf_counter() - t0
