@@ -129,23 +129,23 @@ def _r2_adaptor(seed: int):
 
 def tick_samples(ticks: int = 5000, seed: int = 0) -> dict[str, np.ndarray]:
     """Per-tick seconds of the state read, the adaptor tick and mj_step, interleaved on R2 under
-    random rows (the arm presses on and wipes the board): ``state``, ``vic``, ``step``, and
-    ``vic_reference`` (the readable tick on the same states, not applied)."""
+    random rows (the arm presses on and wipes the board): ``state``, ``vic``, ``step``; then
+    ``vic_reference``: the readable tick replayed on the same states in a second pass (run between
+    the ticks it would evict the compiled tick's caches and slow it)."""
+    import copy
+
     env, adaptor = _r2_adaptor(seed)
     rng = np.random.default_rng(seed)
     out = {k: np.empty(ticks) for k in ("state", "vic", "step", "vic_reference")}
     s = env.robot_state()
-    reference = None
-    if adaptor.compiled:  # a twin on the reference path, fed the same states, for the speed-up line
-        _, reference = _r2_adaptor(seed)
-        reference.compiled = False
+    rows: dict[int, tuple] = {}  # tick -> (state, row) where a row was set
+    states = []
     try:
         for i in range(ticks):
             if i % env.ticks_per_step == 0:
                 row = np.concatenate([rng.normal(0, 0.2, 3), np.zeros(3), [1.0]])
+                rows[i] = (copy.deepcopy(s), row)
                 adaptor.set_action(s, row)
-                if reference is not None:
-                    reference.set_action(s, row)
             t0 = time.perf_counter()
             s = env.robot_state()
             t1 = time.perf_counter()
@@ -154,13 +154,23 @@ def tick_samples(ticks: int = 5000, seed: int = 0) -> dict[str, np.ndarray]:
             env.apply(tau, 1.0)
             env.tick()
             t3 = time.perf_counter()
-            if reference is not None:
-                reference.tick(s)
-            t4 = time.perf_counter()
             out["state"][i], out["vic"][i], out["step"][i] = t1 - t0, t2 - t1, t3 - t2
-            out["vic_reference"][i] = t4 - t3 if reference is not None else t2 - t1
+            if adaptor.compiled:
+                states.append(copy.deepcopy(s))
     finally:
         env.close()
+    if not adaptor.compiled:
+        out["vic_reference"][:] = out["vic"]
+        return out
+    env, reference = _r2_adaptor(seed)  # the same start, on the readable tick
+    env.close()
+    reference.compiled = False
+    for i, st in enumerate(states):
+        if i in rows:
+            reference.set_action(*rows[i])
+        t0 = time.perf_counter()
+        reference.tick(st)
+        out["vic_reference"][i] = time.perf_counter() - t0
     return out
 
 
@@ -241,8 +251,8 @@ def closed_loop_figure(steps: int = 60, repeats: int = 3, seed: int = 0) -> Figu
     loop_s, bare_s = [], []
     try:
         for r in range(repeats):
+            ep.reset(seed)  # its settling ticks are neither timed nor replayed
             env.apply = recording_apply if r == 0 else apply  # the first pass keeps the torques
-            ep.reset(seed)
             t0 = time.perf_counter()
             for row in rows:
                 ep.step(row)
@@ -420,41 +430,49 @@ def slow_coach_figures(
 
 
 def workers_figure(
-    tasks: tuple[str, ...] = ("R1", "R2"), episodes: int = 4, max_steps: int = 150, workers: int = 2
+    tasks: tuple[str, ...] = ("R1", "R2"), episodes: int = 4, max_steps: int = 400, workers: int = 2
 ) -> Figure:
-    """Episodes per second of ``eval --workers N`` vs ``--workers 1`` on the MuJoCo scenes, both
-    stages, no rendering (``benchmarks/eval_workers.py`` prints the detail); the two record sets
-    must be equal (timings aside)."""
-    from compliantvla.evaluation.protocol import ProtocolConfig
-    from compliantvla.evaluation.runner import TIMING_KEYS, EvalConfig, run_eval
+    """Episodes per second of ``compliantvla eval --workers N`` vs ``--workers 1``, each run as the
+    command a user types (its own process: start-up, imports and the kernels' load counted in both),
+    MuJoCo scenes, both stages, no plots. The two runs' records must be equal, timings aside.
 
-    cfg = EvalConfig(
-        tasks=tasks, episodes=episodes, seed=0, workers=1, protocol=ProtocolConfig(max_env_steps=max_steps)
-    )
+    (Timing both inside one process measured 1.3-1.5x: the pool then forks a parent that has just
+    run the whole serial suite.)"""
+    import json
+    import subprocess
+    import sys
+
+    from compliantvla.evaluation.runner import TIMING_KEYS
+
     n = len(tasks) * 2 * episodes
+    walls, records = [], []
     with tempfile.TemporaryDirectory() as tmp:
-        run_eval(replace(cfg, tasks=tasks[:1], episodes=1, protocol=ProtocolConfig(max_env_steps=5)), tmp)
-        t0 = time.perf_counter()
-        serial = run_eval(cfg, os.path.join(tmp, "w1"))
-        t1 = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        pooled = run_eval(replace(cfg, workers=workers), os.path.join(tmp, "wn"))
-        tn = time.perf_counter() - t0
-
-    def strip(records: list[dict]) -> list[dict]:
-        return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in records]
-
-    same = strip(serial) == strip(pooled)
+        for w in (1, workers):
+            out = os.path.join(tmp, f"w{w}")
+            cmd = [sys.executable, "-m", "compliantvla.cli", "eval", "--tasks", ",".join(tasks)]
+            cmd += ["--episodes", str(episodes), "--seed", "0", "--max-steps", str(max_steps)]
+            cmd += ["--workers", str(w), "--no-plots", "--out", out]
+            t0 = time.perf_counter()
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            walls.append(time.perf_counter() - t0)
+            if done.returncode != 0:
+                why = (done.stderr.strip().splitlines() or ["no output"])[-1]
+                return _unavailable("eval_workers", "episodes/s", 1.7, True, f"eval failed: {why}")
+            with open(os.path.join(out, "results.json")) as f:
+                eps = json.load(f)["episodes"]
+            records.append([{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in eps])
+    same = records[0] == records[1]
     return Figure(
         "eval_workers",
-        n / tn if same else math.nan,
+        n / walls[1] if same else math.nan,
         "episodes/s",
-        n / t1,
+        n / walls[0],
         "--workers 1",
         1.7,
         True,
         1,
-        f"{','.join(tasks)} x 2 stages x {episodes} seeds, <= {max_steps} env steps, {os.cpu_count()} CPUs"
+        f"compliantvla eval --tasks {','.join(tasks)} --episodes {episodes} --max-steps {max_steps}: "
+        f"{n} episodes, {walls[0]:.1f} s vs {walls[1]:.1f} s, {os.cpu_count()} CPUs"
         + ("" if same else "; the record sets DIFFER"),
     )
 
@@ -511,7 +529,7 @@ def run_bench(
         figs += [f for f in got if f.name in want]
     if "eval_workers" in want:
         say("eval --workers 2 vs 1 ...")
-        figs.append(workers_figure(episodes=1 if quick else 4, max_steps=40 if quick else 150))
+        figs.append(workers_figure(episodes=1 if quick else 4, max_steps=40 if quick else 400))
     order = {n: i for i, n in enumerate(FIGURE_NAMES)}
     figs.sort(key=lambda f: order[f.name])
     return figs, info

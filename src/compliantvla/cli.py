@@ -963,7 +963,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if unknown:
             raise UserError(f"--only {','.join(unknown)}: unknown; expected any of {', '.join(FIGURE_NAMES)}")
     log = None if args.json else (lambda line: print(line, file=sys.stderr, flush=True))
-    figs, info = run_bench(only=only, ticks=args.ticks, quick=args.quick, log=log)
+    # the backends print as they load (LIBERO's task order): stdout holds the figures alone
+    with contextlib.redirect_stdout(sys.stderr):
+        figs, info = run_bench(only=only, ticks=args.ticks, quick=args.quick, log=log)
     if args.json:
         print(json.dumps([f.as_json() for f in figs], indent=1))
     else:

@@ -135,6 +135,11 @@ def _njit(fn):
     return numba.njit(cache=True, nogil=True, fastmath=False)(fn) if HAVE_NUMBA else fn
 
 
+def _njit_inline(fn):
+    # helpers inlined into the two kernels: no cache entries of their own to load at start-up
+    return numba.njit(inline="always", nogil=True, fastmath=False)(fn) if HAVE_NUMBA else fn
+
+
 def none_as_nan(x: float | None) -> float:
     """A parameter that may be None, as the kernels read it (NaN: None)."""
     return math.nan if x is None else float(x)
@@ -153,7 +158,7 @@ def compiled_tick_supported(config) -> bool:
 # --- small dense linear algebra (7x7 and 6x6: below the size where LAPACK's blocking pays) -------
 
 
-@_njit
+@_njit_inline
 def _lu_solve(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray, perm: np.ndarray) -> bool:
     """out = a^-1 b by LU with partial pivoting (LAPACK's gesv for small n); False where a pivot is
     exactly zero (numpy's LinAlgError). ``work`` (n, n), ``perm`` (n,) int scratch."""
@@ -201,7 +206,7 @@ def _lu_solve(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray, p
     return True
 
 
-@_njit
+@_njit_inline
 def _orientation_error(rd: np.ndarray, r: np.ndarray, out: np.ndarray) -> None:
     """``rotations.orientation_error(rd, r)`` into ``out``: quat_log(mat_to_quat(rd r^T))."""
     m00 = rd[0, 0] * r[0, 0] + rd[0, 1] * r[0, 1] + rd[0, 2] * r[0, 2]
@@ -245,7 +250,7 @@ SCRATCH_BLOCK = 16 * 7
 SCRATCH_SIZE = 9 * SCRATCH_BLOCK
 
 
-@_njit
+@_njit_inline
 def _take(scratch: np.ndarray, block: int, rows: int, cols: int) -> np.ndarray:
     """Block ``block`` of ``scratch`` as a (rows, cols) view."""
     start = block * SCRATCH_BLOCK

@@ -198,7 +198,8 @@ class PinocchioReads:
         self._s2p = None if np.array_equal(s2p, identity) else s2p  # None: no reordering to do
         self._p2s = None if np.array_equal(p2s, identity) else p2s
         frame = int(model.link_id_to_frame_index[tcp_index])
-        self._joint = model.model.frames[frame].parent
+        fr = model.model.frames[frame]
+        self._joint = fr.parentJoint if hasattr(fr, "parentJoint") else fr.parent  # pinocchio 3 / 2
         self._link2joint = model.model.frames[frame].placement
         self._joint_from_link = self._link2joint.toActionMatrixInverse()
 
