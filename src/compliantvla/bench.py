@@ -525,7 +525,8 @@ def run_bench(
             figs.append(backend_figure(name, task, steps=10 if quick else 30, repeats=1 if quick else 2))
     if want & {"slow_coach_tick_p99", "slow_coach_throughput"}:
         say("3 s coach vs instant coach, realtime ...")
-        got = slow_coach_figures(steps=20 if quick else 60, repeats=1 if quick else 2)
+        # p99 of ~3000 ticks moves 20-40 % between runs on a shared 2-core box: the median of 5
+        got = slow_coach_figures(steps=20 if quick else 60, repeats=1 if quick else 5)
         figs += [f for f in got if f.name in want]
     if "eval_workers" in want:
         say("eval --workers 2 vs 1 ...")
