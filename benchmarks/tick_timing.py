@@ -1,6 +1,8 @@
-"""Benchmark: VIC tick time vs. mj_step time on the R2 scene, measured in one run.
+"""Benchmark: the adaptor's tick and the state read vs. one mj_step on the R2 scene, in one run.
 
 OPENBLAS_NUM_THREADS=1 python benchmarks/tick_timing.py [--ticks 5000]
+
+The same figures as ``compliantvla bench --only vic_tick,vic_tick_p99,state_read`` (docs/performance.md).
 """
 
 import argparse
