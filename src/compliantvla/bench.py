@@ -400,30 +400,15 @@ def slow_coach_figures(
             p99[kind].append(float(np.percentile(ticks, 99)) * 1e6)
             rate[kind].append(r)
     note = f"R2, {steps} env steps paced at 20 Hz, coach replying after {delay_s:g} s vs at once"
+    figures = (
+        ("slow_coach_tick_p99", p99, "us", 1.05, False),
+        ("slow_coach_throughput", rate, "env steps/s", 0.95, True),
+    )
     return [
-        Figure(
-            "slow_coach_tick_p99",
-            float(np.median(p99["slow"])),
-            "us",
-            float(np.median(p99["instant"])),
-            "the same with an instant coach",
-            1.05,
-            False,
-            repeats,
-            note,
-        ),
-        Figure(
-            "slow_coach_throughput",
-            float(np.median(rate["slow"])),
-            "env steps/s",
-            float(np.median(rate["instant"])),
-            "the same with an instant coach",
-            0.95,
-            True,
-            repeats,
-            note,
-        ),
-    ]
+        Figure(name, float(np.median(x["slow"])), unit, float(np.median(x["instant"])),
+               "the same with an instant coach", target, higher, repeats, note)
+        for name, x, unit, target, higher in figures
+    ]  # fmt: skip
 
 
 # --- eval --workers 2 vs 1 ---------------------------------------------------------------------------
