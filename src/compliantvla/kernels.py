@@ -1,11 +1,13 @@
 """Compiled kernels of the 1 kHz path (numba, ``cache=True``), each beside the reference it mirrors.
 
-The readable references stay where they are and stay the definition: ``Adaptor.tick`` (gains) and
-``ImpedanceController.prepare`` / ``compute`` (Lambda, the law, the null space, the limits), and the
-MuJoCo scenes' ``robot_state``. What is here does the same arithmetic in one compiled call per tick,
-because numpy spends ~1 us per call on 3- to 7-element arrays and the reference tick makes ~100 of
-them: more than the MuJoCo step it drives (docs/performance.md). ``tests/test_kernels.py`` holds each
-kernel to its reference within 1e-9 on random states, singular and near-singular Jacobians included.
+The readable references stay where they are and stay the definition: ``Adaptor.tick_reference``
+(the gains, then ``ImpedanceController.prepare`` / ``compute``: Lambda, the law, the null space, the
+limits) and the MuJoCo scenes' ``robot_state_reference``. What is here does the same arithmetic in
+one compiled call per tick, because numpy spends ~1 us per call on 3- to 7-element arrays and the
+reference tick makes ~100 of them: more than the MuJoCo step it drives (docs/performance.md).
+``tests/test_kernels.py`` holds each kernel to its reference within 1e-9 on random states, singular
+and near-singular Jacobians included (more only where the solve is worse conditioned than a
+Panda's: its ``_tolerance``).
 
 - ``adaptor_tick``: the adaptor's whole tick where its configuration is the one every task runs
   (``AdaptorConfig.motion`` and ``.approach`` off; ``compiled_tick_supported``). It commits nothing
@@ -17,8 +19,9 @@ kernel to its reference within 1e-9 on random states, singular and near-singular
 
 Which path runs: ``kernel_mode()``, from ``COMPLIANTVLA_KERNELS`` (``auto``, the default: compiled
 where numba is installed, the ``fast`` extra; ``reference``: the readable path; ``compiled``: numba
-or a clear error). The first compiled call of a new install compiles (~10 s) and caches the machine
-code next to this file (``__pycache__``); later processes load it in well under a second.
+or a clear error). The first compiled call of a new install compiles (~30 s on 2 cores) and caches
+the machine code next to this file (``__pycache__``; numba falls back to a user cache directory
+where that is not writable); later processes load it in ~0.7 s (``warm_up``).
 """
 
 from __future__ import annotations

@@ -835,8 +835,11 @@ class FrankaEnv:
         cfg = self.config = config
         self._closed = True  # until the process state below is changed
         self.task = _task_spec(cfg.task_id)
+        from compliantvla import kernels
         from compliantvla.envs.mujoco.scene import BaselineGains
 
+        if kernels.use_compiled():  # the kernels' load (~0.7 s) before any 1 kHz loop runs: an
+            kernels.warm_up()  # Adaptor built per episode would otherwise load them beside a live loop
         self.baseline_gains = BaselineGains()
         loopback = is_loopback(cfg.robot_ip)
         if not loopback and not cfg.confirm_user_stop:
