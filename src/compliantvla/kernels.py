@@ -133,14 +133,16 @@ def use_compiled() -> bool:
 
 
 def _njit(fn):
-    # nogil: a robot's control thread may run beside the env-step thread; no fastmath, so the
-    # arithmetic is IEEE's, as numpy's is (the agreement tests rely on it)
-    return numba.njit(cache=True, nogil=True, fastmath=False)(fn) if HAVE_NUMBA else fn
+    # The GIL is kept (no nogil): a kernel takes microseconds, and a robot's 1 kHz thread that let
+    # go of it mid-tick waited up to the 5 ms switch interval to get it back from a busy camera or
+    # env-step thread (HIL with simulated cameras: loop period p50 5 ms). No fastmath: the
+    # arithmetic is IEEE's, as numpy's is (the agreement tests rely on it).
+    return numba.njit(cache=True, fastmath=False)(fn) if HAVE_NUMBA else fn
 
 
 def _njit_inline(fn):
     # helpers inlined into the two kernels: no cache entries of their own to load at start-up
-    return numba.njit(inline="always", nogil=True, fastmath=False)(fn) if HAVE_NUMBA else fn
+    return numba.njit(inline="always", fastmath=False)(fn) if HAVE_NUMBA else fn
 
 
 def none_as_nan(x: float | None) -> float:
