@@ -415,7 +415,7 @@ class Adaptor:
         self.touching = bool(sc[kernels.S_TOUCHING])
         self.in_contact = bool(sc[kernels.S_IN_CONTACT])
         c.reading_ok = c._dynamics_ok = c._have_mass_good = True
-        return self._ktau.copy()
+        return self._ktau  # no allocation per tick: valid until the next tick (callers apply it now)
 
     def _new_tank(self) -> imp.EnergyTank:
         c = self.config
@@ -532,7 +532,8 @@ class Adaptor:
         """Joint torques for this physics tick. Pure computation: no I/O, no locks, no waiting.
 
         The compiled kernel (``kernels.adaptor_tick``) where ``compiled``; the reference
-        (``tick_reference``) on the ticks it declines (a fault, a pending posture target)."""
+        (``tick_reference``) on the ticks it declines (a fault, a pending posture target). The
+        compiled tick returns its own buffer: copy the torque to keep it past the next tick."""
         if self.compiled and not self.controller._q_nominal_pending:
             tau = self._tick_compiled(state)
             if tau is not None:

@@ -256,6 +256,15 @@ SCRATCH_SIZE = 9 * SCRATCH_BLOCK
 
 
 @_njit_inline
+def _in_bounds(x: np.ndarray, centre: np.ndarray, inv_half: np.ndarray, start: int) -> bool:
+    """Every |(x_i - centre) / half| <= 1 from ``start`` of the check buffer (NaN fails)."""
+    ok = True
+    for i in range(x.size):
+        ok &= abs((x[i] - centre[start + i]) * inv_half[start + i]) <= 1.0
+    return ok
+
+
+@_njit_inline
 def _take(scratch: np.ndarray, block: int, rows: int, cols: int) -> np.ndarray:
     """Block ``block`` of ``scratch`` as a (rows, cols) view."""
     start = block * SCRATCH_BLOCK
@@ -335,41 +344,15 @@ def adaptor_tick(
     if not ok or not tr <= p[P_MAX_MASS_TRACE]:
         return STATUS_BAD_MASS
 
-    # -- the controller's input check (ImpedanceController._check), on what the law will use ----
-    # (the gains are checked below, once computed)
+    # -- the controller's input check (ImpedanceController._check), on what the law will use, in
+    # its buffer's order; the gains are checked below, once computed
     idx = 0
     bad = False
-    for i in range(n):
-        bad |= not abs((q[i] - check_centre[idx]) * check_inv_half[idx]) <= 1.0
-        idx += 1
-    for i in range(n):
-        bad |= not abs((dq[i] - check_centre[idx]) * check_inv_half[idx]) <= 1.0
-        idx += 1
-    for i in range(3):
-        bad |= not abs((tcp_pos[i] - check_centre[idx]) * check_inv_half[idx]) <= 1.0
-        idx += 1
-    for i in range(3):
-        for j in range(3):
-            bad |= not abs((tcp_rot[i, j] - check_centre[idx]) * check_inv_half[idx]) <= 1.0
-            idx += 1
-    for r in range(6):
-        for i in range(n):
-            bad |= not abs((jac[r, i] - check_centre[idx]) * check_inv_half[idx]) <= 1.0
-            idx += 1
-    for i in range(n):
-        bad |= not abs((coriolis[i] - check_centre[idx]) * check_inv_half[idx]) <= 1.0
-        idx += 1
-    for i in range(n):
-        bad |= not abs((gravity[i] - check_centre[idx]) * check_inv_half[idx]) <= 1.0
-        idx += 1
-    for i in range(3):
-        bad |= not abs((target_pos[i] - check_centre[idx]) * check_inv_half[idx]) <= 1.0
-        idx += 1
-    for i in range(3):
-        for j in range(3):
-            bad |= not abs((target_rot[i, j] - check_centre[idx]) * check_inv_half[idx]) <= 1.0
-            idx += 1
-    gain_idx = idx
+    for x in (q, dq, tcp_pos, tcp_rot.reshape(-1), jac.reshape(-1), coriolis, gravity, target_pos):
+        bad |= not _in_bounds(x, check_centre, check_inv_half, idx)
+        idx += x.size
+    bad |= not _in_bounds(target_rot.reshape(-1), check_centre, check_inv_half, idx)
+    gain_idx = idx + 9
     if bad:
         return STATUS_BAD_READING
 
@@ -473,9 +456,8 @@ def adaptor_tick(
 
     # -- the gains' check (the last group of _check) -------------------------------------------
     for group in (k_prop, damp, k_o, d_o):
-        for i in range(3):
-            bad |= not abs((group[i] - check_centre[gain_idx]) * check_inv_half[gain_idx]) <= 1.0
-            gain_idx += 1
+        bad |= not _in_bounds(group, check_centre, check_inv_half, gain_idx)
+        gain_idx += 3
     if bad:
         return STATUS_BAD_READING
 
