@@ -385,12 +385,7 @@ class Adaptor:
 
     def _tick_compiled(self, state: RobotState) -> np.ndarray | None:
         """``kernels.adaptor_tick``; None where it committed nothing (the reference tick then runs)."""
-        if not self._ksynced:
-            self._sync_compiled()
-        sc, c = self._kscal, self.controller
-        sc[kernels.S_TANK_J] = self.tank.energy_j
-        sc[kernels.S_PEAK_SQ] = self._force_peak_sq
-        sc[kernels.S_LAST_CONTACT_S] = self._last_contact_s
+        self.enter_compiled()
         status = kernels.adaptor_tick(
             state.q_rad,
             state.dq_rad_per_s,
@@ -402,20 +397,49 @@ class Adaptor:
             state.gravity_nm,
             state.wrench_base_n,
             float(state.time_s),
-            self._k_coach,
-            self.target_pos_base_m,
-            self.target_rot_base,
-            *self._kargs,
+            *self.compiled_args(),
         )
         if status != kernels.STATUS_OK:
             return None
+        self.leave_compiled()
+        return self._ktau  # no allocation per tick: valid until the next tick (callers apply it now)
+
+    # --- the compiled tick driven from a compiled loop (kernels.fused_ticks) -------------------
+
+    def fusable(self) -> bool:
+        """Whether a compiled physics loop may run this adaptor's ticks (``kernels.fused_ticks``):
+        the compiled tick covers the configuration, no posture target is pending, and ``tick`` is
+        this class's own (a subclass or wrapper that overrides it gets it called every tick)."""
+        own_tick = type(self).tick is _ADAPTOR_TICK
+        return self.compiled and own_tick and not self.controller._q_nominal_pending
+
+    def enter_compiled(self) -> None:
+        """Before compiled ticks: the kernel's buffers hold the adaptor's memory, its scalars too."""
+        if not self._ksynced:
+            self._sync_compiled()
+        sc = self._kscal
+        sc[kernels.S_TANK_J] = self.tank.energy_j
+        sc[kernels.S_PEAK_SQ] = self._force_peak_sq
+        sc[kernels.S_LAST_CONTACT_S] = self._last_contact_s
+
+    def compiled_args(self) -> tuple:
+        """``kernels.adaptor_tick``'s arguments after the state's and the time."""
+        return (self._k_coach, self.target_pos_base_m, self.target_rot_base, *self._kargs)
+
+    def leave_compiled(self) -> None:
+        """After compiled ticks that all committed: the scalars back into the attributes."""
+        sc, c = self._kscal, self.controller
         self.tank.energy_j = float(sc[kernels.S_TANK_J])
         self._force_peak_sq = float(sc[kernels.S_PEAK_SQ])
         self._last_contact_s = float(sc[kernels.S_LAST_CONTACT_S])
         self.touching = bool(sc[kernels.S_TOUCHING])
         self.in_contact = bool(sc[kernels.S_IN_CONTACT])
         c.reading_ok = c._dynamics_ok = c._have_mass_good = True
-        return self._ktau  # no allocation per tick: valid until the next tick (callers apply it now)
+
+    @property
+    def compiled_torque_nm(self) -> np.ndarray:
+        """The last compiled tick's joint torques (its buffer: valid until the next tick)."""
+        return self._ktau
 
     def _new_tank(self) -> imp.EnergyTank:
         c = self.config
@@ -666,3 +690,7 @@ class Adaptor:
                 v = v - twist[:3]
             self.tank.refill(float(np.sum(g.damping_ns_per_m * v * v)), cfg.physics_period_s)
         return tau
+
+
+# ``Adaptor.fusable``: the tick a compiled loop may stand in for (not a subclass's or a wrapper's)
+_ADAPTOR_TICK = Adaptor.tick

@@ -249,16 +249,23 @@ def closed_loop_figure(steps: int = 60, repeats: int = 3, seed: int = 0) -> Figu
         apply(tau, gripper)
 
     loop_s, bare_s = [], []
+    fused = env.fuse_ticks
     try:
-        for r in range(repeats):
-            ep.reset(seed)  # its settling ticks are neither timed nor replayed
-            env.apply = recording_apply if r == 0 else apply  # the first pass keeps the torques
+        # the torques to replay, from an untimed pass of the per-tick loop (it calls ``apply``; the
+        # compiled loop writes MuJoCo's ctrl itself, with the same torques: tests/test_kernels.py)
+        ep.reset(seed)  # its settling ticks are neither timed nor replayed
+        env.apply, env.fuse_ticks = recording_apply, False
+        for row in rows:
+            ep.step(row)
+        ep.adaptor.runner.finish(env.robot_state().time_s)
+        env.apply, env.fuse_ticks = apply, fused
+        for _ in range(repeats):
+            ep.reset(seed)
             t0 = time.perf_counter()
             for row in rows:
                 ep.step(row)
             loop_s.append(time.perf_counter() - t0)
             ep.adaptor.runner.finish(env.robot_state().time_s)
-            env.apply = apply
             env.reset(seed)
             t0 = time.perf_counter()
             for tau in taus:
@@ -266,7 +273,7 @@ def closed_loop_figure(steps: int = 60, repeats: int = 3, seed: int = 0) -> Figu
                 env.tick()
             bare_s.append(time.perf_counter() - t0)
     finally:
-        env.apply = apply
+        env.apply, env.fuse_ticks = apply, fused
         env.close()
     ticks = len(taus)
     return Figure(
@@ -278,7 +285,8 @@ def closed_loop_figure(steps: int = 60, repeats: int = 3, seed: int = 0) -> Figu
         0.67,
         True,
         repeats,
-        f"{steps} env steps = {ticks} ticks per pass",
+        f"{steps} env steps = {ticks} ticks per pass; "
+        + ("ticks in compiled calls (fused)" if fused else "one Python call per step of a tick"),
     )
 
 

@@ -50,7 +50,10 @@ __all__ = [
     "STATUS_OK",
     "adaptor_tick",
     "compiled_tick_supported",
+    "fused_ticks",
     "kernel_mode",
+    "monitor_update",
+    "mujoco_entry_points",
     "scene_state",
     "use_compiled",
     "warm_up",
@@ -623,6 +626,241 @@ def scene_state(
     return qpos[fin0] + qpos[fin1]
 
 
+# --- the force monitor's update (safety.ForceMonitor.update) ---------------------------------------
+
+# ForceMonitor's fields in the array the compiled loop updates (ForceMonitor.to_array / load_array)
+(
+    M_LIMIT_N,
+    M_CONSECUTIVE,
+    M_CONTACT_THRESHOLD_N,
+    M_SAMPLES,
+    M_VIOLATION_SAMPLES,
+    M_INVALID_SAMPLES,
+    M_RUN_LENGTH,
+    M_LONGEST_RUN,
+    M_TRIPPED,
+    M_TRIPPED_AT,  # -1: not tripped
+    M_PEAK_X,
+    M_PEAK_Y,
+    M_PEAK_Z,
+    M_CONTACT_SUM_N,
+    M_CONTACT_SAMPLES,
+    N_MONITOR,
+) = range(16)
+
+
+@_njit_inline
+def monitor_update(mon: np.ndarray, fx: float, fy: float, fz: float) -> None:
+    """``ForceMonitor.update`` on its array form (``M_*``): the same comparisons in the same order."""
+    fx, fy, fz = abs(fx), abs(fy), abs(fz)
+    mon[M_SAMPLES] += 1.0
+    if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
+        mon[M_INVALID_SAMPLES] += 1.0
+        mon[M_RUN_LENGTH] = 0.0
+        return
+    if fx > mon[M_PEAK_X]:
+        mon[M_PEAK_X] = fx
+    if fy > mon[M_PEAK_Y]:
+        mon[M_PEAK_Y] = fy
+    if fz > mon[M_PEAK_Z]:
+        mon[M_PEAK_Z] = fz
+    norm = (fx * fx + fy * fy + fz * fz) ** 0.5
+    if norm > mon[M_CONTACT_THRESHOLD_N]:
+        mon[M_CONTACT_SUM_N] += norm
+        mon[M_CONTACT_SAMPLES] += 1.0
+    lim = mon[M_LIMIT_N]
+    if fx > lim or fy > lim or fz > lim:
+        mon[M_VIOLATION_SAMPLES] += 1.0
+        mon[M_RUN_LENGTH] += 1.0
+        mon[M_LONGEST_RUN] = max(mon[M_LONGEST_RUN], mon[M_RUN_LENGTH])
+        if mon[M_RUN_LENGTH] >= mon[M_CONSECUTIVE] and mon[M_TRIPPED] == 0.0:
+            mon[M_TRIPPED] = 1.0
+            mon[M_TRIPPED_AT] = mon[M_SAMPLES]
+    else:
+        mon[M_RUN_LENGTH] = 0.0
+
+
+# --- MuJoCo's C API from compiled code ---------------------------------------------------------------
+# The fused loop below calls libmujoco's mj_step1/2, mj_jacSite and mj_fullM by address (the shared
+# library the Python bindings load, opened again by ctypes: the same instance). The addresses are
+# arguments, not constants baked into the code, so the kernel's cache stays valid across processes.
+
+if HAVE_NUMBA:
+    from llvmlite import ir
+    from numba import types
+    from numba.extending import intrinsic
+
+    def _ptr(builder, value):
+        return builder.inttoptr(value, ir.IntType(8).as_pointer())
+
+    @intrinsic
+    def _call_p2(typingctx, fn, a, b):
+        """``void fn(void *a, void *b)``: mj_step1 / mj_step2 (model, data)."""
+
+        def codegen(context, builder, signature, args):
+            fnty = ir.FunctionType(ir.VoidType(), [ir.IntType(8).as_pointer()] * 2)
+            ptrs = [_ptr(builder, a) for a in args[1:]]
+            builder.call(builder.inttoptr(args[0], fnty.as_pointer()), ptrs)
+            return context.get_dummy_value()
+
+        return types.void(types.int64, types.int64, types.int64), codegen
+
+    @intrinsic
+    def _call_p3(typingctx, fn, a, b, c):
+        """``void fn(void *a, void *b, void *c)``: mj_fullM (model, data, dst)."""
+
+        def codegen(context, builder, signature, args):
+            fnty = ir.FunctionType(ir.VoidType(), [ir.IntType(8).as_pointer()] * 3)
+            ptrs = [_ptr(builder, a) for a in args[1:]]
+            builder.call(builder.inttoptr(args[0], fnty.as_pointer()), ptrs)
+            return context.get_dummy_value()
+
+        return types.void(types.int64, types.int64, types.int64, types.int64), codegen
+
+    @intrinsic
+    def _call_p4i(typingctx, fn, a, b, c, d, i):
+        """``void fn(void *a, void *b, void *c, void *d, int i)``: mj_jacSite (m, d, jacp, jacr, site)."""
+
+        def codegen(context, builder, signature, args):
+            i8p = ir.IntType(8).as_pointer()
+            fnty = ir.FunctionType(ir.VoidType(), [i8p, i8p, i8p, i8p, ir.IntType(32)])
+            ptrs = [_ptr(builder, a) for a in args[1:5]]
+            site = builder.trunc(args[5], ir.IntType(32))
+            builder.call(builder.inttoptr(args[0], fnty.as_pointer()), [*ptrs, site])
+            return context.get_dummy_value()
+
+        return types.void(*([types.int64] * 6)), codegen
+
+
+# ``fused_ticks``' address vector
+A_STEP1, A_STEP2, A_JAC_SITE, A_FULL_M, A_MODEL, A_DATA, A_JACP, A_JACR, A_MFULL, N_ADDRESSES = range(10)
+_MUJOCO_FUNCTIONS = ("mj_step1", "mj_step2", "mj_jacSite", "mj_fullM")
+_entry_points: np.ndarray | bool | None = False  # False: not looked up yet
+
+
+def mujoco_entry_points() -> np.ndarray | None:
+    """Addresses of ``mj_step1``, ``mj_step2``, ``mj_jacSite``, ``mj_fullM`` in the libmujoco the
+    bindings loaded (int64 (4,)), or None where it cannot be opened (the per-tick loop runs then)."""
+    global _entry_points
+    if _entry_points is False:
+        _entry_points = _find_entry_points()
+    return _entry_points  # type: ignore[return-value]
+
+
+def _find_entry_points() -> np.ndarray | None:
+    import ctypes
+    from pathlib import Path
+
+    import mujoco
+
+    here = Path(mujoco.__file__).parent
+    # the bindings' own copy, by the name they link (libmujoco.so.X.Y.Z, libmujoco.X.Y.Z.dylib, mujoco.dll)
+    names = ("libmujoco.so.*", "libmujoco*.dylib", "mujoco.dll")
+    libs = [p for pattern in names for p in sorted(here.glob(pattern))]
+    for lib_path in libs:
+        try:
+            lib = ctypes.CDLL(str(lib_path))
+            version = lib.mj_versionString
+            version.restype = ctypes.c_char_p
+            if version().decode() != mujoco.mj_versionString():
+                continue
+            return np.array(
+                [ctypes.cast(getattr(lib, name), ctypes.c_void_p).value for name in _MUJOCO_FUNCTIONS],
+                dtype=np.int64,
+            )
+        except (OSError, AttributeError):
+            continue
+    return None
+
+
+@_njit
+def fused_ticks(
+    addr: np.ndarray,
+    n_ticks: int,
+    time_s: float,
+    period_s: float,
+    gripper_ctrl: float,
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    qfrc_bias: np.ndarray,
+    site_xpos: np.ndarray,
+    site_xmat: np.ndarray,
+    sensordata: np.ndarray,
+    subtree_com: np.ndarray,
+    ctrl: np.ndarray,
+    jacp: np.ndarray,
+    jacr: np.ndarray,
+    mfull: np.ndarray,
+    ids: np.ndarray,
+    weight: np.ndarray,
+    q: np.ndarray,
+    dq: np.ndarray,
+    tcp_pos: np.ndarray,
+    tcp_rot: np.ndarray,
+    jac: np.ndarray,
+    mass: np.ndarray,
+    coriolis: np.ndarray,
+    gravity: np.ndarray,
+    wrench: np.ndarray,
+    monitor: np.ndarray,
+    k_coach: np.ndarray,
+    target_pos: np.ndarray,
+    target_rot: np.ndarray,
+    p: np.ndarray,
+    scal: np.ndarray,
+    vec: np.ndarray,
+    ctl: np.ndarray,
+    check_centre: np.ndarray,
+    check_inv_half: np.ndarray,
+    minv_jt: np.ndarray,
+    lam: np.ndarray,
+    mass_good: np.ndarray,
+    work: np.ndarray,
+    perm: np.ndarray,
+    scratch: np.ndarray,
+    tau_out: np.ndarray,
+    out: np.ndarray,
+) -> int:
+    """``n_ticks`` of the adaptor stage's physics loop on a MuJoCo scene in one call: per tick the
+    state read (mj_jacSite, mj_fullM, ``scene_state``), the 1 kHz monitor (``monitor_update``), the
+    adaptor's tick (``adaptor_tick``), the torque and the gripper into ``ctrl``, then mj_step2 and
+    mj_step1, as ``EpisodeStepper.step`` does them one Python call at a time.
+
+    Returns the ticks done. One less than ``n_ticks`` (the tick ``k`` returned) means the adaptor's
+    kernel declined it: its state is read and judged, nothing else of it is done, and the caller
+    runs the reference tick on it. ``out``: [time of the last state read, gripper opening then,
+    the declined tick's status]. ``addr``: ``A_*`` (functions, then MjModel, MjData, jacp, jacr, mfull).
+    """
+    t = time_s
+    out[2] = STATUS_OK
+    m, d = addr[A_MODEL], addr[A_DATA]
+    nq = q.shape[0]
+    for k in range(n_ticks):
+        _call_p4i(addr[A_JAC_SITE], m, d, addr[A_JACP], addr[A_JACR], ids[0])
+        _call_p3(addr[A_FULL_M], m, d, addr[A_MFULL])
+        out[1] = scene_state(
+            qpos, qvel, qfrc_bias, site_xpos, site_xmat, sensordata, subtree_com, jacp, jacr, mfull,
+            ids, weight, q, dq, tcp_pos, tcp_rot, jac, mass, coriolis, gravity, wrench,
+        )  # fmt: skip
+        out[0] = t
+        monitor_update(monitor, wrench[0], wrench[1], wrench[2])
+        status = adaptor_tick(
+            q, dq, tcp_pos, tcp_rot, jac, mass, coriolis, gravity, wrench, t, k_coach, target_pos,
+            target_rot, p, scal, vec, ctl, check_centre, check_inv_half, minv_jt, lam, mass_good,
+            work, perm, scratch, tau_out,
+        )  # fmt: skip
+        if status != STATUS_OK:
+            out[2] = status
+            return k
+        for i in range(nq):
+            ctrl[i] = tau_out[i]
+        ctrl[nq] = gripper_ctrl
+        _call_p2(addr[A_STEP2], m, d)
+        _call_p2(addr[A_STEP1], m, d)
+        t = t + period_s  # MuJoCo's own d->time += timestep
+    return n_ticks
+
+
 def warm_up() -> None:
     """Load (or, on a new install, compile) both kernels now, in the caller's thread, on dummy
     arguments of the types the tick passes: the first call costs ~0.5 s (~20 s compiling), which
@@ -640,4 +878,13 @@ def warm_up() -> None:
         z(9), z(9), z(9), z((2, 3)), z((2, 9)), z(6), z((2, 3)), z((3, 9)), z((3, 9)), z((9, 9)),
         np.array([0, 1, 1, 0, 3, 7, 8], dtype=np.int64), z(3),
         z(n), z(n), z(3), z((3, 3)), z((6, n)), z((n, n)), z(n), z(n), z(6),
+    )  # fmt: skip
+    ctrl = z(n + 1)
+    fused_ticks(
+        z(N_ADDRESSES, dtype=np.int64), 0, 0.0, 0.001, 0.0, z(9), z(9), z(9), z((2, 3)), z((2, 9)),
+        z(6), z((2, 3)), ctrl, z((3, 9)), z((3, 9)), z((9, 9)),
+        np.array([0, 1, 1, 0, 3, 7, 8], dtype=np.int64), z(3),
+        z(n), z(n), z(3), z((3, 3)), z((6, n)), z((n, n)), z(n), z(n), z(6), z(N_MONITOR),
+        z(3), z(3), eye3, z(N_PARAMS), z(N_SCALARS), z((9, 3)), z((7, n)), z(200), z(200),
+        z((n, 6)), np.eye(6), np.eye(n), z((n, n)), z(n, dtype=np.int64), z(SCRATCH_SIZE), z(n), z(3),
     )  # fmt: skip

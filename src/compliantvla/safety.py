@@ -83,6 +83,40 @@ class ForceMonitor:
             self.update(row)
         return self.tripped
 
+    def to_array(self) -> np.ndarray:
+        """The monitor as the compiled loop updates it (``kernels.monitor_update``; ``kernels.M_*``)."""
+        from compliantvla import kernels as k
+
+        a = np.empty(k.N_MONITOR)
+        a[k.M_LIMIT_N], a[k.M_CONSECUTIVE], a[k.M_CONTACT_THRESHOLD_N] = (
+            self.limit_n,
+            self.consecutive,
+            self.contact_threshold_n,
+        )
+        a[k.M_SAMPLES], a[k.M_VIOLATION_SAMPLES], a[k.M_INVALID_SAMPLES] = (
+            self.samples,
+            self.violation_samples,
+            self.invalid_samples,
+        )
+        a[k.M_RUN_LENGTH], a[k.M_LONGEST_RUN] = self.run_length, self.longest_run
+        a[k.M_TRIPPED] = self.tripped
+        a[k.M_TRIPPED_AT] = -1 if self.tripped_at_sample is None else self.tripped_at_sample
+        a[k.M_PEAK_X : k.M_PEAK_Z + 1] = self.peak_force_n
+        a[k.M_CONTACT_SUM_N], a[k.M_CONTACT_SAMPLES] = self.contact_force_sum_n, self.contact_samples
+        return a
+
+    def load_array(self, a: np.ndarray) -> None:
+        """Take the counts back from ``to_array``'s form after the compiled loop updated it."""
+        from compliantvla import kernels as k
+
+        self.samples, self.violation_samples = int(a[k.M_SAMPLES]), int(a[k.M_VIOLATION_SAMPLES])
+        self.invalid_samples, self.run_length = int(a[k.M_INVALID_SAMPLES]), int(a[k.M_RUN_LENGTH])
+        self.longest_run, self.tripped = int(a[k.M_LONGEST_RUN]), bool(a[k.M_TRIPPED])
+        self.tripped_at_sample = None if a[k.M_TRIPPED_AT] < 0 else int(a[k.M_TRIPPED_AT])
+        self.peak_force_n[:] = a[k.M_PEAK_X : k.M_PEAK_Z + 1]
+        self.contact_force_sum_n = float(a[k.M_CONTACT_SUM_N])
+        self.contact_samples = int(a[k.M_CONTACT_SAMPLES])
+
     @property
     def mean_contact_force_n(self) -> float | None:
         return self.contact_force_sum_n / self.contact_samples if self.contact_samples else None

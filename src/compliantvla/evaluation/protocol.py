@@ -363,7 +363,14 @@ class EpisodeStepper:
             if log is not None:
                 w_log, a_log, k_log = np.empty((n, 6)), np.empty((n, 3)), np.empty((n, 3))
             tau = None
-            for i in range(n):
+            first = 0
+            # MuJoCo scenes run the ticks in compiled calls where they can (the same ticks, in
+            # order). Looked up on the type: a wrapper that delegates attributes (a fault drill, a
+            # user's sensor model) keeps its own robot_state / apply / tick, one call per tick.
+            fused = getattr(type(env), "run_adaptor_ticks", None)
+            if fused is not None and log is None:
+                first, tau = fused(env, adaptor, phys_mon, n)
+            for i in range(first, n):
                 s = env.robot_state()
                 phys_mon.update(s.wrench_base_n)
                 # the wrist proximity sensor, read when the approach limiter asks (inf: none)

@@ -21,6 +21,7 @@ PATCH_M = 0.01
 ERASER_HALF_M = np.array([0.03, 0.02, 0.01])
 CLEAN_FORCE_N = 0.5
 SUCCESS_FRACTION = 0.9
+CHECK_EVERY_TICKS = 5  # the wipe check every 5 ms: the eraser moves < 5 mm between checks
 
 
 class WipeBoard(FrankaScene):
@@ -110,9 +111,18 @@ class WipeBoard(FrankaScene):
                 total += abs(self._f6[0])
         return total
 
+    def fused_block_ticks(self, remaining: int) -> int:
+        return min(remaining, CHECK_EVERY_TICKS - self._tick_count % CHECK_EVERY_TICKS)
+
+    def after_ticks(self, n: int) -> None:
+        # the block ended on a check tick (fused_block_ticks): the n - 1 before it only count
+        if n:
+            self._tick_count += n - 1
+            self.after_tick()
+
     def after_tick(self) -> None:
         self._tick_count += 1
-        if self._tick_count % 5:  # every 5 ms: the eraser moves < 5 mm between checks
+        if self._tick_count % CHECK_EVERY_TICKS:
             return
         if self._eraser_normal_force() < CLEAN_FORCE_N:
             return

@@ -122,6 +122,19 @@ class FrankaScene:
             dtype=np.int64,
         )
         self._weight_n = self._payload_mass_kg * self._gravity
+        # the adaptor stage's ticks in one compiled call (run_adaptor_ticks), where numba and
+        # libmujoco's entry points are there: the functions', then MjModel's, MjData's and the
+        # scratch arrays' addresses (fixed for the scene's life)
+        self._fused_addr: np.ndarray | None = None
+        entry = kernels.mujoco_entry_points() if self._compiled_state else None
+        if entry is not None:
+            scratch = (a.ctypes.data for a in (self._jacp, self._jacr, self._mfull))
+            self._fused_addr = np.array([*entry, m._address, d._address, *scratch], dtype=np.int64)
+        self._fused_out = np.zeros(3)
+        # run_adaptor_ticks' switch. Off: the protocol's per-tick loop runs every tick (tests); off
+        # by default in a subclass that overrides the per-tick calls the compiled loop stands in for
+        own = all(getattr(type(self), f) is getattr(FrankaScene, f) for f in ("robot_state", "apply", "tick"))
+        self.fuse_ticks = self._fused_addr is not None and own
         self._render_enabled = render
         self._renderer: mujoco.Renderer | None = None
         self._scene_option = mujoco.MjvOption()
@@ -307,6 +320,66 @@ class FrankaScene:
         mujoco.mj_step2(self.model, self.data)
         mujoco.mj_step1(self.model, self.data)
         self.after_tick()
+
+    # --- the adaptor stage's ticks in one compiled call ------------------------------------------
+
+    def fused_block_ticks(self, remaining: int) -> int:
+        """How many of the ``remaining`` ticks one compiled call may run before ``after_tick`` must
+        see the state: all here (this scene's ``after_tick`` does nothing). A task whose
+        ``after_tick`` looks at the state every k ticks ends each block on such a tick."""
+        return remaining
+
+    def after_ticks(self, n: int) -> None:
+        """``n`` calls of ``after_tick`` after a block of compiled ticks that ended where
+        ``fused_block_ticks`` said (a task may count them in one go)."""
+        for _ in range(n):
+            self.after_tick()
+
+    def run_adaptor_ticks(self, adaptor, monitor, n: int) -> tuple[int, np.ndarray | None]:
+        """Up to ``n`` ticks of the adaptor stage in compiled calls (``kernels.fused_ticks``): per
+        tick the state read, ``monitor.update`` on its wrench, ``adaptor.tick``, ``apply`` with the
+        adaptor's gripper and ``tick``, as the protocol's per-tick loop runs them, without a Python
+        call per step of it. Returns (ticks done, the last tick's torque buffer).
+
+        (0, None) where the compiled loop cannot run (no numba or libmujoco entry points, an
+        adaptor that is not ``fusable``, ``fuse_ticks`` off); fewer than ``n`` after a tick the
+        adaptor's kernel declined (that tick ran its reference tick here): the caller's per-tick
+        loop does the rest.
+        """
+        if not (self.fuse_ticks and self._fused_addr is not None and adaptor.fusable()):
+            return 0, None
+        m, d, s, out = self.model, self.data, self._state, self._fused_out
+        gripper = adaptor.gripper
+        self._gripper_cmd = min(max(float(gripper), -1.0), 1.0)  # apply's arithmetic, once per call
+        gripper_ctrl = GRIPPER_OPEN_CTRL * 0.5 * (1.0 - self._gripper_cmd)
+        mon = monitor.to_array()
+        adaptor.enter_compiled()
+        after = (
+            *self._state_arrays, self._ctrl, self._jacp, self._jacr, self._mfull, self._state_ids,
+            self._weight_n, s.q_rad, s.dq_rad_per_s, s.tcp_pos_base_m, s.tcp_rot_base, s.jac_base,
+            s.mass_matrix, s.coriolis_nm, s.gravity_nm, s.wrench_base_n, mon, *adaptor.compiled_args(), out,
+        )  # fmt: skip
+        addr, period_s, fused_ticks = self._fused_addr, m.opt.timestep, kernels.fused_ticks
+        done = ran = want = 0
+        while done < n:
+            want = self.fused_block_ticks(n - done)
+            ran = fused_ticks(addr, want, d.time, period_s, gripper_ctrl, *after)
+            self.after_ticks(ran)
+            done += ran
+            if ran < want:
+                break
+        monitor.load_array(mon)
+        s.time_s, s.gripper_opening_m = float(out[0]), float(out[1])
+        tau = None
+        if done:
+            adaptor.leave_compiled()
+            tau = adaptor.compiled_torque_nm
+        if ran < want:  # declined: its state is read and judged; the adaptor's reference tick runs it
+            tau = adaptor.tick(s)
+            self.apply(tau, gripper)
+            self.tick()
+            done += 1
+        return done, tau
 
     @property
     def ticks_per_step(self) -> int:
