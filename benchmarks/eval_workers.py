@@ -26,7 +26,7 @@ from compliantvla.bench import format_table, workers_figure
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", default="R1,R2")
-    ap.add_argument("--episodes", type=int, default=4, help="seeds per task and stage")
+    ap.add_argument("--episodes", type=int, default=20, help="seeds per task and stage")
     ap.add_argument("--max-steps", type=int, default=400, help="env steps per episode at most")
     ap.add_argument("--workers", type=int, default=2, help="the pool size compared with 1 worker")
     args = ap.parse_args()

@@ -417,10 +417,8 @@ class Adaptor:
         """Before compiled ticks: the kernel's buffers hold the adaptor's memory, its scalars too."""
         if not self._ksynced:
             self._sync_compiled()
-        sc = self._kscal
-        sc[kernels.S_TANK_J] = self.tank.energy_j
-        sc[kernels.S_PEAK_SQ] = self._force_peak_sq
-        sc[kernels.S_LAST_CONTACT_S] = self._last_contact_s
+        # the kernel's scalars (kernels.S_*): tank, peak^2, last contact first; one call each way
+        self._kscal[:3] = (self.tank.energy_j, self._force_peak_sq, self._last_contact_s)
 
     def compiled_args(self) -> tuple:
         """``kernels.adaptor_tick``'s arguments after the state's and the time."""
@@ -428,12 +426,10 @@ class Adaptor:
 
     def leave_compiled(self) -> None:
         """After compiled ticks that all committed: the scalars back into the attributes."""
-        sc, c = self._kscal, self.controller
-        self.tank.energy_j = float(sc[kernels.S_TANK_J])
-        self._force_peak_sq = float(sc[kernels.S_PEAK_SQ])
-        self._last_contact_s = float(sc[kernels.S_LAST_CONTACT_S])
-        self.touching = bool(sc[kernels.S_TOUCHING])
-        self.in_contact = bool(sc[kernels.S_IN_CONTACT])
+        c = self.controller
+        tank_j, self._force_peak_sq, self._last_contact_s, touching, in_contact = self._kscal.tolist()
+        self.tank.energy_j = tank_j
+        self.touching, self.in_contact = touching > 0.5, in_contact > 0.5
         c.reading_ok = c._dynamics_ok = c._have_mass_good = True
 
     @property

@@ -209,7 +209,49 @@ def tick_figures(ticks: int = 5000, seed: int = 0) -> tuple[list[Figure], str]:
     ]
     ref = float(np.median(us["vic_reference"]))
     info = f"reference tick (readable numpy) {ref:.1f} us: the {path} tick is {ref / vic:.1f}x faster"
+    floor = timing_floor(vic * 1e-6, step * 1e-6, ticks)
+    if floor is not None:
+        info += (
+            f"\nthis machine's p99 / median for fixed compiled work of the tick's median length, "
+            f"with the rest of a tick's time between calls (same run): {floor:.2f}"
+        )
     return figs, info
+
+
+def timing_floor(length_s: float, rest_s: float, samples: int) -> float | None:
+    """p99 / median of a fixed compiled busy loop lasting ``length_s``, timed as the tick is (one
+    Python call each, ``rest_s`` of other work between): what the machine alone (interrupts, a
+    VM's steal) does to a figure like ``vic_tick_p99``. None without numba."""
+    try:
+        import numba
+    except ImportError:
+        return None
+
+    @numba.njit
+    def work(n: int) -> float:
+        acc = 0.0
+        for i in range(n):
+            acc += math.sqrt(acc + i)
+        return acc
+
+    work(10)
+    n = 1000
+    for _ in range(40):  # calibrate: n iterations last length_s (to a few %)
+        t0 = time.perf_counter()
+        for _ in range(50):
+            work(n)
+        dt = (time.perf_counter() - t0) / 50
+        n = max(1, int(n * length_s / max(dt, 1e-9)))
+        if abs(dt - length_s) < 0.03 * length_s:
+            break
+    n_rest = max(1, int(n * rest_s / length_s))
+    out = np.empty(samples)
+    for i in range(samples):
+        t0 = time.perf_counter()
+        work(n)
+        out[i] = time.perf_counter() - t0
+        work(n_rest)
+    return float(np.percentile(out, 99) / np.median(out))
 
 
 def run_tick_benchmark(ticks: int = 5000, seed: int = 0) -> dict:
@@ -423,7 +465,7 @@ def slow_coach_figures(
 
 
 def workers_figure(
-    tasks: tuple[str, ...] = ("R1", "R2"), episodes: int = 4, max_steps: int = 400, workers: int = 2
+    tasks: tuple[str, ...] = ("R1", "R2"), episodes: int = 20, max_steps: int = 400, workers: int = 2
 ) -> Figure:
     """Episodes per second of ``compliantvla eval --workers N`` vs ``--workers 1``, each run as the
     command a user types (its own process: start-up, imports and the kernels' load counted in both),
@@ -455,6 +497,7 @@ def workers_figure(
                 eps = json.load(f)["episodes"]
             records.append([{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in eps])
     same = records[0] == records[1]
+    ceiling = parallel_ceiling(workers)
     return Figure(
         "eval_workers",
         n / walls[1] if same else math.nan,
@@ -466,8 +509,29 @@ def workers_figure(
         1,
         f"compliantvla eval --tasks {','.join(tasks)} --episodes {episodes} --max-steps {max_steps}: "
         f"{n} episodes, {walls[0]:.1f} s vs {walls[1]:.1f} s, {os.cpu_count()} CPUs"
-        + ("" if same else "; the record sets DIFFER"),
+        + ("" if same else "; the record sets DIFFER")
+        + f"; this machine's ceiling ({workers} copies of one CPU-bound loop at once / one): {ceiling:.2f}x",
     )
+
+
+_BUSY_LOOP = "import math\ns = 0.0\nfor i in range(6_000_000):\n    s += math.sqrt(i + s % 7)\n"
+
+
+def parallel_ceiling(copies: int = 2) -> float:
+    """Throughput of ``copies`` processes running the same pure-Python loop at once over one alone:
+    what the machine gives parallel work (a VM's cores share more than a real box's do)."""
+    import subprocess
+    import sys
+
+    def wall(n: int) -> float:
+        t0 = time.perf_counter()
+        procs = [subprocess.Popen([sys.executable, "-c", _BUSY_LOOP]) for _ in range(n)]
+        for p in procs:
+            p.wait()
+        return time.perf_counter() - t0
+
+    one = wall(1)
+    return copies * one / wall(copies)
 
 
 # --- all of them -------------------------------------------------------------------------------------
@@ -523,7 +587,8 @@ def run_bench(
         figs += [f for f in got if f.name in want]
     if "eval_workers" in want:
         say("eval --workers 2 vs 1 ...")
-        figs.append(workers_figure(episodes=1 if quick else 4, max_steps=40 if quick else 400))
+        # 20 seeds: a CPU-bound suite (with 4, start-up and the first scene build were 40 % of it)
+        figs.append(workers_figure(episodes=1 if quick else 20, max_steps=40 if quick else 400))
     order = {n: i for i, n in enumerate(FIGURE_NAMES)}
     figs.sort(key=lambda f: order[f.name])
     return figs, info

@@ -115,6 +115,7 @@ STATUS_BAD_TORQUE = 3  # the law's output is not finite (the reference's backsto
 ROT_DAMPING_MODES = {"unit": 0, "unit_capped": 1, "lambda": 2}
 
 # the scalars adaptor_tick reads and writes (``scal``)
+# (this order: Adaptor.enter_compiled / leave_compiled move them as one slice)
 S_TANK_J, S_PEAK_SQ, S_LAST_CONTACT_S, S_TOUCHING, S_IN_CONTACT, N_SCALARS = range(6)
 
 
