@@ -50,3 +50,23 @@ def test_bench_text_table_and_a_bad_figure_name() -> None:
     ]
     with pytest.raises(ValueError, match="unknown figure"):
         run_bench(only=["warp_drive"])
+
+
+def test_tick_jitter_script_prints_the_tick_beside_fixed_work() -> None:
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("numba")
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "tick_jitter.py"
+    cmd = [sys.executable, str(script), "--ticks", "300"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert [line.split()[0] for line in lines] == ["tick", "busy", "mj_step"]
+    for line in lines:
+        m = re.search(r"median +([\d.]+) us +p99 +([\d.]+) us +p99/median ([\d.]+)", line)
+        assert m, line
+        med, p99, ratio = map(float, m.groups())
+        assert 0 < med <= p99 and ratio == pytest.approx(p99 / med, rel=0.01)  # printed to 0.1 us

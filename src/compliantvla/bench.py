@@ -209,49 +209,7 @@ def tick_figures(ticks: int = 5000, seed: int = 0) -> tuple[list[Figure], str]:
     ]
     ref = float(np.median(us["vic_reference"]))
     info = f"reference tick (readable numpy) {ref:.1f} us: the {path} tick is {ref / vic:.1f}x faster"
-    floor = timing_floor(vic * 1e-6, step * 1e-6, ticks)
-    if floor is not None:
-        info += (
-            f"\nthis machine's p99 / median for fixed compiled work of the tick's median length, "
-            f"with the rest of a tick's time between calls (same run): {floor:.2f}"
-        )
     return figs, info
-
-
-def timing_floor(length_s: float, rest_s: float, samples: int) -> float | None:
-    """p99 / median of a fixed compiled busy loop lasting ``length_s``, timed as the tick is (one
-    Python call each, ``rest_s`` of other work between): what the machine alone (interrupts, a
-    VM's steal) does to a figure like ``vic_tick_p99``. None without numba."""
-    try:
-        import numba
-    except ImportError:
-        return None
-
-    @numba.njit
-    def work(n: int) -> float:
-        acc = 0.0
-        for i in range(n):
-            acc += math.sqrt(acc + i)
-        return acc
-
-    work(10)
-    n = 1000
-    for _ in range(40):  # calibrate: n iterations last length_s (to a few %)
-        t0 = time.perf_counter()
-        for _ in range(50):
-            work(n)
-        dt = (time.perf_counter() - t0) / 50
-        n = max(1, int(n * length_s / max(dt, 1e-9)))
-        if abs(dt - length_s) < 0.03 * length_s:
-            break
-    n_rest = max(1, int(n * rest_s / length_s))
-    out = np.empty(samples)
-    for i in range(samples):
-        t0 = time.perf_counter()
-        work(n)
-        out[i] = time.perf_counter() - t0
-        work(n_rest)
-    return float(np.percentile(out, 99) / np.median(out))
 
 
 def run_tick_benchmark(ticks: int = 5000, seed: int = 0) -> dict:
