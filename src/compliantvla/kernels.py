@@ -685,6 +685,9 @@ def monitor_update(mon: np.ndarray, fx: float, fy: float, fz: float) -> None:
 # The fused loop below calls libmujoco's mj_step1/2, mj_jacSite and mj_fullM by address (the shared
 # library the Python bindings load, opened again by ctypes: the same instance). The addresses are
 # arguments, not constants baked into the code, so the kernel's cache stays valid across processes.
+# MuJoCo's warnings (a bad qacc resets the data) behave as through the bindings; a fatal mju_error
+# inside these calls (an arena too small for the scene) would end the process instead of raising
+# mujoco.FatalError: R1/R2 episodes use < 50 kB of the default 14 MB arena (measured).
 
 if HAVE_NUMBA:
     from llvmlite import ir
@@ -827,9 +830,9 @@ def fused_ticks(
     adaptor's tick (``adaptor_tick``), the torque and the gripper into ``ctrl``, then mj_step2 and
     mj_step1, as ``EpisodeStepper.step`` does them one Python call at a time.
 
-    Returns the ticks done. One less than ``n_ticks`` (the tick ``k`` returned) means the adaptor's
-    kernel declined it: its state is read and judged, nothing else of it is done, and the caller
-    runs the reference tick on it. ``out``: [time of the last state read, gripper opening then,
+    Returns the ticks done, ``k``. Fewer than ``n_ticks`` means the adaptor's kernel declined tick
+    ``k``: its state is read and judged, nothing else of it is done, and the caller runs the
+    reference tick on it. ``out``: [time of the last state read, gripper opening then,
     the declined tick's status]. ``addr``: ``A_*`` (functions, then MjModel, MjData, jacp, jacr, mfull).
     """
     t = time_s
