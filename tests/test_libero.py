@@ -6,8 +6,6 @@ in the default suite (~20 s with the env build); multi-episode runs are marked s
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -208,15 +206,20 @@ def test_baseline_step_samples_every_physics_tick(t4_env) -> None:
 
 
 @pytest.mark.slow
-def test_no_render_eval_runs_at_30_steps_per_s(t4_env) -> None:
-    t4_env.reset(0)
-    n = 60
-    t0 = time.perf_counter()
-    for _ in range(n):
+def test_no_render_eval_never_renders(t4_env, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without images asked, stepping, observing and judging never render (rendering is ~92 ms a
+    frame; built with ``render=True`` the same loop renders twice a step). The env steps' speed
+    itself is a benchmark, not a test: ``compliantvla bench --only libero_env_steps``."""
+    calls = []
+    t4_env.reset(0)  # robosuite builds a new sim at each reset: patch the one the steps run on
+    sim = t4_env._sim  # robosuite's MjSim: its camera observables and our render() both call this
+    render = sim.render
+    monkeypatch.setattr(sim, "render", lambda *a, **k: calls.append(a) or render(*a, **k))
+    for _ in range(30):
         t4_env.step_baseline(np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]))
-        t4_env.observe()
+        obs = t4_env.observe()
         t4_env.success()
-    assert n / (time.perf_counter() - t0) >= 30.0
+    assert calls == [] and not obs.images
 
 
 @pytest.mark.slow
