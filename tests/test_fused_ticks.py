@@ -149,6 +149,9 @@ def test_what_the_fused_loop_does_not_stand_in_for() -> None:
         env.reset(0)
         env.fuse_ticks = False
         assert env.run_adaptor_ticks(Adaptor(), ForceMonitor(), 50) == (0, None)
+        env.fuse_ticks = True
+        env.tick = env.tick  # replaced on the instance (a test's logged tick): called every tick
+        assert env.run_adaptor_ticks(Adaptor(), ForceMonitor(), 50) == (0, None)
     finally:
         env.close()
 

@@ -251,14 +251,15 @@ def closed_loop_figure(steps: int = 60, repeats: int = 3, seed: int = 0) -> Figu
     loop_s, bare_s = [], []
     fused = env.fuse_ticks
     try:
-        # the torques to replay, from an untimed pass of the per-tick loop (it calls ``apply``; the
-        # compiled loop writes MuJoCo's ctrl itself, with the same torques: tests/test_kernels.py)
+        # the torques to replay, from an untimed pass of the per-tick loop: an ``apply`` replaced on
+        # the instance is called every tick (the compiled loop writes MuJoCo's ctrl itself, with
+        # the same torques: tests/test_fused_ticks.py)
         ep.reset(seed)  # its settling ticks are neither timed nor replayed
-        env.apply, env.fuse_ticks = recording_apply, False
+        env.apply = recording_apply
         for row in rows:
             ep.step(row)
         ep.adaptor.runner.finish(env.robot_state().time_s)
-        env.apply, env.fuse_ticks = apply, fused
+        del env.apply  # the class's own again: the timed passes run as an eval does
         for _ in range(repeats):
             ep.reset(seed)
             t0 = time.perf_counter()
@@ -273,7 +274,7 @@ def closed_loop_figure(steps: int = 60, repeats: int = 3, seed: int = 0) -> Figu
                 env.tick()
             bare_s.append(time.perf_counter() - t0)
     finally:
-        env.apply, env.fuse_ticks = apply, fused
+        env.__dict__.pop("apply", None)
         env.close()
     ticks = len(taus)
     return Figure(

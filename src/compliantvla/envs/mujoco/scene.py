@@ -69,6 +69,10 @@ class BaselineGains:
         )
 
 
+# what the compiled loop (run_adaptor_ticks) stands in for, per tick; after_tick it calls between blocks
+_PER_TICK_CALLS = ("robot_state", "apply", "tick", "after_tick")
+
+
 class FrankaScene:
     """Base env: Franka on a table at 1 kHz, 20 Hz control. Subclasses add objects and rules."""
 
@@ -133,7 +137,7 @@ class FrankaScene:
         self._fused_out = np.zeros(3)
         # run_adaptor_ticks' switch. Off: the protocol's per-tick loop runs every tick (tests); off
         # by default in a subclass that overrides the per-tick calls the compiled loop stands in for
-        own = all(getattr(type(self), f) is getattr(FrankaScene, f) for f in ("robot_state", "apply", "tick"))
+        own = all(getattr(type(self), f) is getattr(FrankaScene, f) for f in _PER_TICK_CALLS[:3])
         self.fuse_ticks = self._fused_addr is not None and own
         self._render_enabled = render
         self._renderer: mujoco.Renderer | None = None
@@ -342,11 +346,13 @@ class FrankaScene:
         call per step of it. Returns (ticks done, the last tick's torque buffer).
 
         (0, None) where the compiled loop cannot run (no numba or libmujoco entry points, an
-        adaptor that is not ``fusable``, ``fuse_ticks`` off); fewer than ``n`` after a tick the
+        adaptor that is not ``fusable``, ``fuse_ticks`` off, or one of the per-tick calls replaced
+        on this instance: the caller's loop then calls it every tick); fewer than ``n`` after a tick the
         adaptor's kernel declined (that tick ran its reference tick here): the caller's per-tick
         loop does the rest.
         """
-        if not (self.fuse_ticks and self._fused_addr is not None and adaptor.fusable()):
+        hooked = any(name in self.__dict__ for name in _PER_TICK_CALLS)  # e.g. a test's logged tick
+        if hooked or not (self.fuse_ticks and self._fused_addr is not None and adaptor.fusable()):
             return 0, None
         m, d, s, out = self.model, self.data, self._state, self._fused_out
         gripper = adaptor.gripper
