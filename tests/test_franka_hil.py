@@ -77,8 +77,11 @@ def robot_sim():
     yield from _robot_sim("R2")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def robot_sim_r1():
+    """An R1 robot-sim for its one test only: franky-sim simulates in real time with or without a
+    client (~60 % of a core, measured), and an idle one left running starved the 1 kHz loop of the
+    camera test after it (35 cycles missed in a row in a clean-clone CI run; 0 without it)."""
     yield from _robot_sim("R1")
 
 
