@@ -179,6 +179,27 @@ def _check_common(
 
 
 @hil_only
+def test_hil_r1_push_scene_feeds_the_policy_and_the_judge(robot_sim_r1, tmp_path):
+    """R1 in robot-sim: the stand-in reads the box and the target from the simulator side and heads
+    for the push pose behind the box; the judge's box error is reported; an R2 client is refused."""
+    record, samples, stdout = _episode(robot_sim_r1, "adaptor", tmp_path / "r1", task="R1")
+    # Up to libfranka's own limit in a row (20: the emulated reflex stops the episode there): run
+    # after the other HIL tests on a 2-core box this episode missed up to 15 in a row (2026-12-18,
+    # 4 of 4 full-file runs; alone it stays under 5), with the module's R2 robot-sim idle beside it
+    # (franky-sim simulates in real time without a client: ~50 % of a core). It now runs first,
+    # before the R2 simulator starts. The 1 % budget on all missed cycles holds as for the others.
+    s = _check_common(record, samples, stdout, "adaptor", in_a_row_budget=20)
+    metrics = record["task_metrics"]
+    assert 0.14 < metrics["box_error_m"] < 0.22 and metrics["box_tilt_deg"] < 1.0  # not pushed yet
+    x = column(s, "ee_pos_m")[:, 0]
+    assert x[-1] < x[0] - 0.05  # toward the push pose behind the box (the box is at x ~0.42)
+    r = _cli(
+        "run", "--robot", "franka", "--robot-ip", robot_sim_r1, "--task", "R2", "--out", str(tmp_path / "x")
+    )
+    assert r.returncode == 2 and f"the robot-sim on {robot_sim_r1} serves R1, not R2" in r.stderr
+
+
+@hil_only
 def test_hil_adaptor_episode_applies_the_coachs_gains(robot_sim, tmp_path):
     record, samples, stdout = _episode(robot_sim, "adaptor", tmp_path / "adaptor")
     s = _check_common(record, samples, stdout, "adaptor")
@@ -278,26 +299,6 @@ def test_hil_franka_env_is_an_env_the_episode_stepper_drives(robot_sim):
             assert ep.physics_monitor.samples >= 6 * 50
     finally:
         env.close()
-
-
-@hil_only
-def test_hil_r1_push_scene_feeds_the_policy_and_the_judge(robot_sim_r1, tmp_path):
-    """R1 in robot-sim: the stand-in reads the box and the target from the simulator side and heads
-    for the push pose behind the box; the judge's box error is reported; an R2 client is refused."""
-    record, samples, stdout = _episode(robot_sim_r1, "adaptor", tmp_path / "r1", task="R1")
-    # Up to libfranka's own limit in a row (20: the emulated reflex stops the episode there): run
-    # after the other HIL tests on a 2-core box this episode missed up to 15 in a row (2026-12-18,
-    # 4 of 4 full-file runs; alone it stays under 5; pausing the idle R2 simulator did not help).
-    # The 1 % budget on all missed cycles holds as for the other episodes.
-    s = _check_common(record, samples, stdout, "adaptor", in_a_row_budget=20)
-    metrics = record["task_metrics"]
-    assert 0.14 < metrics["box_error_m"] < 0.22 and metrics["box_tilt_deg"] < 1.0  # not pushed yet
-    x = column(s, "ee_pos_m")[:, 0]
-    assert x[-1] < x[0] - 0.05  # toward the push pose behind the box (the box is at x ~0.42)
-    r = _cli(
-        "run", "--robot", "franka", "--robot-ip", robot_sim_r1, "--task", "R2", "--out", str(tmp_path / "x")
-    )
-    assert r.returncode == 2 and f"the robot-sim on {robot_sim_r1} serves R1, not R2" in r.stderr
 
 
 @hil_only
