@@ -135,10 +135,7 @@ class FrankaScene:
             scratch = (a.ctypes.data for a in (self._jacp, self._jacr, self._mfull))
             self._fused_addr = np.array([*entry, m._address, d._address, *scratch], dtype=np.int64)
         self._fused_out = np.zeros(3)
-        # run_adaptor_ticks' switch. Off: the protocol's per-tick loop runs every tick (tests); off
-        # by default in a subclass that overrides the per-tick calls the compiled loop stands in for
-        own = all(getattr(type(self), f) is getattr(FrankaScene, f) for f in _PER_TICK_CALLS[:3])
-        self.fuse_ticks = self._fused_addr is not None and own
+        self._fuse_switch = True  # ``fuse_ticks``' setter (off: the per-tick loop, e.g. in tests)
         self._render_enabled = render
         self._renderer: mujoco.Renderer | None = None
         self._scene_option = mujoco.MjvOption()
@@ -315,10 +312,14 @@ class FrankaScene:
     def apply(self, torque_nm: np.ndarray, gripper: float) -> None:
         ctrl = self._ctrl
         ctrl[:7] = torque_nm
+        ctrl[7] = self._set_gripper(gripper)
+
+    def _set_gripper(self, gripper: float) -> float:
+        """Keep the gripper command, clipped to [-1, 1]; returns the hand actuator's ctrl."""
         # np.clip's value for a scalar (NaN stays NaN) at a tenth of its cost: this runs every tick
         self._gripper_cmd = min(max(float(gripper), -1.0), 1.0)
         # Hand actuator: 255 = open .. 0 = closed; action -1 open .. +1 closed.
-        ctrl[7] = GRIPPER_OPEN_CTRL * 0.5 * (1.0 - self._gripper_cmd)
+        return GRIPPER_OPEN_CTRL * 0.5 * (1.0 - self._gripper_cmd)
 
     def tick(self) -> None:
         mujoco.mj_step2(self.model, self.data)
@@ -339,25 +340,39 @@ class FrankaScene:
         for _ in range(n):
             self.after_tick()
 
+    @property
+    def fuse_ticks(self) -> bool:
+        """Whether ``run_adaptor_ticks`` runs compiled: numba and libmujoco's entry points are there,
+        the switch is on, and the per-tick calls it stands in for are this class's own (not
+        overridden by a subclass, not replaced on the instance, as a test's logged tick is)."""
+        cls, own = type(self), self.__dict__
+        return (
+            self._fuse_switch
+            and self._fused_addr is not None
+            and all(getattr(cls, f) is getattr(FrankaScene, f) for f in _PER_TICK_CALLS[:3])
+            and not any(f in own for f in _PER_TICK_CALLS)
+        )
+
+    @fuse_ticks.setter
+    def fuse_ticks(self, on: bool) -> None:
+        self._fuse_switch = bool(on)
+
     def run_adaptor_ticks(self, adaptor, monitor, n: int) -> tuple[int, np.ndarray | None]:
         """Up to ``n`` ticks of the adaptor stage in compiled calls (``kernels.fused_ticks``): per
         tick the state read, ``monitor.update`` on its wrench, ``adaptor.tick``, ``apply`` with the
         adaptor's gripper and ``tick``, as the protocol's per-tick loop runs them, without a Python
         call per step of it. Returns (ticks done, the last tick's torque buffer).
 
-        (0, None) where the compiled loop cannot run (no numba or libmujoco entry points, an
-        adaptor that is not ``fusable``, ``fuse_ticks`` off, or one of the per-tick calls replaced
-        on this instance: the caller's loop then calls it every tick); fewer than ``n`` after a tick the
-        adaptor's kernel declined (that tick ran its reference tick here): the caller's per-tick
+        (0, None) where ``fuse_ticks`` is off or the adaptor is not ``fusable``: the caller's loop
+        then makes every per-tick call itself; fewer than ``n`` after a tick the adaptor's kernel
+        declined (that tick ran its reference tick here): the caller's per-tick
         loop does the rest.
         """
-        hooked = any(name in self.__dict__ for name in _PER_TICK_CALLS)  # e.g. a test's logged tick
-        if hooked or not (self.fuse_ticks and self._fused_addr is not None and adaptor.fusable()):
+        if not (self.fuse_ticks and adaptor.fusable()):
             return 0, None
         m, d, s, out = self.model, self.data, self._state, self._fused_out
         gripper = adaptor.gripper
-        self._gripper_cmd = min(max(float(gripper), -1.0), 1.0)  # apply's arithmetic, once per call
-        gripper_ctrl = GRIPPER_OPEN_CTRL * 0.5 * (1.0 - self._gripper_cmd)
+        gripper_ctrl = self._set_gripper(gripper)  # apply's, once per call
         mon = monitor.to_array()
         adaptor.enter_compiled()
         after = (
