@@ -83,6 +83,23 @@ def test_transmit_role_keeps_the_push_axis_stiff():
     assert a.stiffness_n_per_m[2] == RANGE.min_n_per_m
 
 
+def test_a_pause_in_a_push_keeps_the_push_axis_stiff():
+    """A chunk's last rows are zero once the policy believes it is there: the push goes on after
+    them, so a query that sees no commanded motion keeps the push axis at the range maximum (it
+    went to the minimum, the contact normal, and R1's box stalled 2-3 cm short of its target)."""
+    c = RuleCoach()
+    c.advise(inp(force=(-12.0, 0, 4.0), motion=(0.01, 0, 0), role="transmit"))
+    a = c.advise(inp(t=0.5, force=(-12.0, 0, 4.0), motion=(0, 0, 0), velocity=(0.0, 0, 0), role="transmit"))
+    assert a.phase is Phase.CONTACT and a.stiffness_n_per_m[0] == RANGE.max_n_per_m
+    # without a push before it (or with the free role) the contact normal still goes soft
+    for role, first in (("transmit", None), ("free", (0.01, 0, 0))):
+        c.reset()
+        if first is not None:
+            c.advise(inp(force=(-12.0, 0, 4.0), motion=first, role=role))
+        a = c.advise(inp(t=0.5, force=(-12.0, 0, 4.0), motion=(0, 0, 0), velocity=(0.0, 0, 0), role=role))
+        assert a.stiffness_n_per_m[0] == RANGE.min_n_per_m, role
+
+
 def test_primary_axis_has_hysteresis():
     c = RuleCoach()
     assert c.primary_axis(np.array([0.01, 0.0, -0.008])) == 0

@@ -139,7 +139,13 @@ class RuleCoach:
         k = np.full(3, rng.lerp(self.phase_fraction[level]))
         motion = np.asarray(inp.commanded_motion_m, dtype=float)
         primary = self.primary_axis(motion)
-        transmit = inp.extra.get("motion_axis_role") == "transmit" and primary in (0, 1)
+        role_transmit = inp.extra.get("motion_axis_role") == "transmit"
+        if primary is None and phase is Phase.CONTACT and role_transmit:
+            # a pause in a push (a chunk's last rows are zero once the policy believes it is there)
+            # is still the push: measured on R1, the push axis at the range minimum stalled the box
+            # 2-3 cm short of its target for up to 80 env steps
+            primary = self._primary
+        transmit = role_transmit and primary in (0, 1)
         if primary is not None:
             scale = np.full(3, self.constraint_axis_scale)
             scale[primary] = 1.0 if transmit else self.motion_axis_scale
