@@ -10,7 +10,7 @@ finger opening logged at every tick. Every run of 3+ consecutive ticks with an a
 - ``arm``: a fresh touch of the moving arm (the TCP speed 3 ticks before is printed).
 
     .venv/bin/python scripts/trip_causes.py R2 0-4 [severity] [--approach-limit=proximity|command]
-        [--motion-target]
+        [--motion-target] [--reference-mass-kg=KG|none] [--adaptor.FIELD=VALUE]
 """
 
 from __future__ import annotations
@@ -85,6 +85,16 @@ def trips(rows: list[tuple[float, float, float, float, float]], period_s: float)
     return out
 
 
+def _value(text: str):
+    """A flag's value: None, a number, or the text itself."""
+    if text == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
 def main(argv: list[str]) -> int:
     flags = {a for a in argv if a.startswith("--")}
     args = [a for a in argv if not a.startswith("--")]
@@ -100,6 +110,13 @@ def main(argv: list[str]) -> int:
             adaptor = replace(adaptor, approach=ApproachConfig(enabled=True, gate=gate))
     if "--motion-target" in flags:
         adaptor = replace(adaptor, motion=MotionConfig(enabled=True))
+    for flag in flags:
+        if flag.startswith("--reference-mass-kg="):
+            value = flag.split("=", 1)[1]
+            adaptor = replace(adaptor, reference_mass_kg=None if value == "none" else float(value))
+        if flag.startswith("--adaptor."):  # any AdaptorConfig field: --adaptor.contact_hold_s=1.0
+            name, value = flag[len("--adaptor.") :].split("=", 1)
+            adaptor = replace(adaptor, **{name: _value(value)})
     cfg = ProtocolConfig(adaptor=adaptor)
     env = make_env(task)
     kinds: Counter[str] = Counter()

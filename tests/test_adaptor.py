@@ -174,3 +174,54 @@ def test_soft_threshold_follows_a_lower_force_limit():
         AdaptorConfig(force_limit_n=15.0, alpha_soft_threshold_n=20.0)
     with pytest.raises(ValueError, match="force limit must be > 0"):
         AdaptorConfig(force_limit_n=0.0)
+
+
+def test_our_mujoco_arm_scales_k_to_its_reference_mass_and_not_the_rotation(env):
+    """R1/R2 (TaskSpec: 7 kg, rotation "none"): out of contact K_final = K_filt * clip(M_eff / 7 kg,
+    1, 5) per axis, the damping critical on M_eff; K_o = 0.15 of the unscaled K (the wrist carries
+    no armature: scaled with the translation it saturated the drill's wrist torques)."""
+    assert env.task.reference_mass_kg == 7.0 and env.task.rotation_scale == "none"
+    env.reset(0)
+    s = env.robot_state()
+    cfg = AdaptorConfig().for_task(env.task)
+    assert cfg.reference_mass_kg == 7.0 and cfg.rotation_scale == "none"
+    ad = Adaptor(SleepyCoach(0.0), ImpedanceRange(300, 1500), cfg)
+    ad.reset(s, make_input)
+    ad.set_action(s, np.zeros(7))
+    ad.tick(s)
+    m_eff = np.diag(ad.controller.last_lambda)[:3]
+    scale = np.clip(m_eff / 7.0, 1.0, 5.0)
+    k_filt = ad._k_filter.value
+    assert np.allclose(ad.k_final, k_filt * scale * ad.alpha)
+    assert np.allclose(ad.gains.damping_ns_per_m, 2 * 0.7 * np.sqrt(ad.k_final * m_eff))
+    assert np.allclose(ad.gains.rot_stiffness_nm_per_rad, 0.15 * k_filt * ad.alpha)
+    # an explicit mode wins over the task's
+    assert AdaptorConfig(rotation_scale="inertia").for_task(env.task).rotation_scale == "inertia"
+    with pytest.raises(ValueError, match="rotation_scale"):
+        AdaptorConfig(rotation_scale="lambda")
+
+
+def test_row_feedforward_damps_the_velocity_error_out_of_contact_only(env):
+    """``row_feedforward``: out of contact the damper acts on v - row / env step, in contact on v."""
+    env.reset(0)
+    s = env.robot_state()
+    ad = Adaptor(
+        SleepyCoach(0.0), ImpedanceRange(300, 1500), AdaptorConfig(row_feedforward=True).for_task(env.task)
+    )
+    assert not ad.compiled  # the compiled tick does not cover it: the reference tick runs
+    seen = []
+    compute = ad.controller.compute
+
+    def spy(state, pos, rot, gains, twist=None, extra=None):
+        seen.append(None if twist is None else twist.copy())
+        return compute(state, pos, rot, gains, twist, extra)
+
+    ad.controller.compute = spy
+    ad.reset(s, make_input)
+    ad.set_action(s, np.array([0.2, 0.0, -0.1, 0.0, 0.0, 0.0, -1.0]))  # 1 cm, -0.5 cm per 50 ms
+    ad.tick(s)
+    assert np.allclose(seen[-1], [0.2, 0.0, -0.1, 0.0, 0.0, 0.0])  # m/s
+    s.wrench_base_n[:3] = [0.0, 0.0, 40.0]
+    for _ in range(30):  # the 20 ms low-passed force passes the contact onset
+        ad.tick(s)
+    assert ad.in_contact and seen[-1] is None

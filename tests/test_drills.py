@@ -149,7 +149,10 @@ def test_a_200_n_spike_for_1_ms(scene, clean) -> None:
     k, k_clean = trace["stiffness_n_per_m"], clean[1]["stiffness_n_per_m"]
     step = START // 50
     np.testing.assert_array_equal(k[:step], k_clean[:step])
-    assert np.all(k[step:] <= k_clean[step:] + 1e-6)  # never stiffer than without the spike
+    # never stiffer than without the spike: the coach's K after the gain filter (K_final also scales
+    # with the arm's effective mass out of contact, and the two runs' arms part after the spike)
+    kf, kf_clean = trace["filtered_stiffness_n_per_m"], clean[1]["filtered_stiffness_n_per_m"]
+    assert np.all(kf[step:] <= kf_clean[step:] + 1e-6)
     assert np.all(trace["alpha"][step + 4 :] > 0.99)  # alpha is back within 0.2 s (tau 50 ms)
     assert trace["phase"][step + 1] == "Contact" and clean[1]["phase"][step + 1] == "Free_motion"
 

@@ -144,7 +144,7 @@ def _compare(
 
 
 CONFIGS = {
-    "default (R1/R2)": AdaptorConfig(),
+    "default (no task)": AdaptorConfig(),
     "LIBERO-like: reference mass, inertia-scaled rotation": AdaptorConfig(reference_mass_kg=3.0),
     "ManiSkill-like: orientation zeta 2.5": AdaptorConfig(reference_mass_kg=3.5, orientation_zeta=2.5),
     "norm alpha, no tank, no fast decrease": AdaptorConfig(
@@ -156,6 +156,9 @@ CONFIGS = {
     ),
     "translation-scaled rotation, scale in contact": AdaptorConfig(
         reference_mass_kg=1.0, rotation_scale="translation", scale_in_contact=True
+    ),
+    "our MuJoCo arm: reference mass, unscaled rotation": AdaptorConfig(
+        reference_mass_kg=1.0, rotation_scale="none"
     ),
     # unlimited torque and rate: the law's output is not masked by the limiter
     "no limits, clipped errors": AdaptorConfig(
@@ -213,6 +216,7 @@ def test_faulty_readings_take_the_reference_path_and_agree(kind: str) -> None:
 
 def test_the_compiled_tick_declines_what_it_does_not_cover() -> None:
     assert not Adaptor(None, RANGE, AdaptorConfig(motion=MotionConfig(enabled=True))).compiled
+    assert not Adaptor(None, RANGE, AdaptorConfig(row_feedforward=True)).compiled
     # invalid alpha parameters: the reference tick raises alpha_force's error, as before
     a = Adaptor(None, RANGE, AdaptorConfig(alpha_min=0.0))
     assert not a.compiled

@@ -269,7 +269,9 @@ def test_rotation_gains_follow_the_wrists_inertia(env):
         return CoachInput(0.0, "x", np.zeros(6), np.zeros(3), False, np.zeros(3), ImpedanceRange(300, 1500))
 
     m_ref = 0.05  # R2's wrist (I_o ~0.01-0.06 kg m^2) is then "heavy" against I_ref = 7.5e-3
-    cfg = AdaptorConfig(reference_mass_kg=m_ref, energy_tank=False).for_task(env.task)
+    cfg = AdaptorConfig(reference_mass_kg=m_ref, energy_tank=False, rotation_scale="inertia").for_task(
+        env.task
+    )
     ad = Adaptor(RuleCoach(), ImpedanceRange(300, 1500), cfg)
     ad.reset(s, make_input)
     ad.set_action(s, np.zeros(7))
@@ -322,7 +324,7 @@ def test_orientation_damping_ratio_comes_from_the_task(env):
     def make_input():
         return CoachInput(0.0, "x", np.zeros(6), np.zeros(3), False, np.zeros(3), ImpedanceRange(300, 1500))
 
-    task = replace(env.task, reference_mass_kg=0.05, orientation_zeta=2.5)
+    task = replace(env.task, reference_mass_kg=0.05, orientation_zeta=2.5, rotation_scale="inertia")
     cfg = AdaptorConfig(energy_tank=False).for_task(task)
     assert cfg.orientation_zeta == 2.5
     assert AdaptorConfig(orientation_zeta=1.0).for_task(task).orientation_zeta == 1.0

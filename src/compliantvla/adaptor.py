@@ -125,7 +125,8 @@ class AdaptorConfig:
     # the same bandwidth as the translation, e.g. OSC's sqrt(150) rad/s on LIBERO at 1500 N/m) and
     # damps it on I_o (LIBERO's wrist carries 1-90 kg m^2 of armature: the unit-inertia D_o leaves
     # it at zeta ~0.2); "translation": the translational axes' mass scale, unit-inertia damping.
-    rotation_scale: str = "inertia"
+    # None: the task's (TaskSpec.rotation_scale: "inertia", our MuJoCo arm "translation").
+    rotation_scale: str | None = None
     max_rotation_scale: float = 20.0
     # contact as the adaptor sees it, at the tick: the 20 ms low-passed |F| above the onset
     # ("touching"), held for contact_hold_s ("in contact"; the force budget and the bandwidth
@@ -133,11 +134,15 @@ class AdaptorConfig:
     contact_onset_force_n: float = 5.0
     contact_hold_s: float = 0.5
     approach: ApproachConfig = field(default_factory=ApproachConfig)
+    # With the per-step target: out of contact the damper acts on v - v_row (the row's translation
+    # over the env step), not on v, so a well-damped arm is not held back from the commanded motion
+    row_feedforward: bool = False
 
     def __post_init__(self) -> None:
         check_choice("AdaptorConfig.orientation_damping", self.orientation_damping, ORIENTATION_DAMPING_MODES)
         check_choice("AdaptorConfig.alpha_mode", self.alpha_mode, ALPHA_MODES)
-        check_choice("AdaptorConfig.rotation_scale", self.rotation_scale, ROTATION_SCALE_MODES)
+        if self.rotation_scale is not None:
+            check_choice("AdaptorConfig.rotation_scale", self.rotation_scale, ROTATION_SCALE_MODES)
         if self.max_rotation_scale < 1.0:
             raise ValueError(f"max_rotation_scale must be >= 1, got {self.max_rotation_scale}")
         if self.max_stiffness_scale < 1.0:
@@ -176,6 +181,7 @@ class AdaptorConfig:
             if cfg.reference_mass_kg is None
             else cfg.reference_mass_kg,
             orientation_zeta=task.orientation_zeta if cfg.orientation_zeta is None else cfg.orientation_zeta,
+            rotation_scale=task.rotation_scale if cfg.rotation_scale is None else cfg.rotation_scale,
         )
 
     def for_physics_rate(self, physics_hz: float) -> AdaptorConfig:
@@ -228,12 +234,15 @@ class Adaptor:
         self._guarded_target = np.zeros(3)
         self._soft_threshold_n = cfg.soft_threshold_n  # resolved once, not per tick
         # the orientation gains follow the wrist's inertia (rotation_scale), relative to I_ref
-        self._rot_by_inertia = cfg.rotation_scale == "inertia" and cfg.reference_mass_kg is not None
+        self._rot_by_inertia = cfg.rotation_scale in (None, "inertia") and cfg.reference_mass_kg is not None
+        # "none": the orientation gains as without a reference mass (0.15 of the unscaled K)
+        self._rot_unscaled = cfg.rotation_scale == "none"
         self._rot_zeta = imp.ORIENTATION_ZETA if cfg.orientation_zeta is None else cfg.orientation_zeta
         self._ref_inertia_kg_m2 = (
             cfg.orientation_ratio * cfg.reference_mass_kg if cfg.reference_mass_kg is not None else None
         )
         self._target_twist = np.zeros(6)
+        self._row_twist = np.zeros(6)
         self.m_eff = np.ones(6)
         self.in_contact = False
         self._last_contact_s = -np.inf
@@ -305,7 +314,8 @@ class Adaptor:
         p[kernels.P_ZETA] = cfg.zeta
         p[kernels.P_ROT_K_MIN] = cfg.limits.rot_stiffness_min_nm_per_rad
         p[kernels.P_ROT_K_MAX] = cfg.limits.rot_stiffness_max_nm_per_rad
-        p[kernels.P_BY_INERTIA] = self._rot_by_inertia
+        # the rotation mode: 1 on the wrist's inertia, 2 unscaled, 0 with the translational scale
+        p[kernels.P_BY_INERTIA] = 1.0 if self._rot_by_inertia else (2.0 if self._rot_unscaled else 0.0)
         p[kernels.P_ORIENTATION_RATIO] = cfg.orientation_ratio
         p[kernels.P_REF_INERTIA] = kernels.none_as_nan(self._ref_inertia_kg_m2)
         p[kernels.P_MAX_ROT_SCALE] = cfg.max_rotation_scale
@@ -486,6 +496,7 @@ class Adaptor:
         self.target_pos_base_m, self.target_rot_base = deltas_to_target(
             state.tcp_pos_base_m, state.tcp_rot_base, self.commanded_motion_m, delta_rotvec_rad
         )
+        self._row_twist[:3] = self.commanded_motion_m / self.config.control_period_s
 
     def _with_force_peak(self, make_input: Callable[[], CoachInput]) -> Callable[[], CoachInput]:
         def build() -> CoachInput:
@@ -615,6 +626,10 @@ class Adaptor:
             if rot_scale is not None:
                 k_o = k_o * rot_scale
                 rot_max = rot_max * rot_scale
+        elif self._rot_unscaled:
+            k_o = imp.orientation_stiffness(
+                k_prop if scale is None else k_prop / scale, cfg.orientation_ratio
+            )
         else:
             # the rotational clamp scales with the translational one (bandwidth, not hardware, on a
             # sim arm whose inertia is scaled)
@@ -653,6 +668,8 @@ class Adaptor:
                 self._target_twist[:3] = tgt.vel_m_per_s
                 self._target_twist[3:] = tgt.ang_vel_rad_per_s
                 twist = self._target_twist
+        elif cfg.row_feedforward and not cfg.motion.enabled and not self.in_contact:
+            twist = self._row_twist
         extra = None
         target = self.target_pos_base_m
         if cfg.approach.enabled:

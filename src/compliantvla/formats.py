@@ -212,8 +212,9 @@ ALPHA_MODES: tuple[str, ...] = ("axis", "norm")
 ORIENTATION_DAMPING_MODES: tuple[str, ...] = ("unit", "unit_capped", "lambda")
 # How the orientation gains follow a task's reference mass (AdaptorConfig.rotation_scale):
 # "inertia": K_o by I_o / I_ref, I_ref = orientation_ratio * m_ref, damped on I_o;
-# "translation": by the translational axes' mass scale, unit-inertia damping (as first landed).
-ROTATION_SCALE_MODES: tuple[str, ...] = ("inertia", "translation")
+# "translation": by the translational axes' mass scale, unit-inertia damping (as first landed);
+# "none": as without a reference mass (0.15 of the unscaled K, unit-inertia damping).
+ROTATION_SCALE_MODES: tuple[str, ...] = ("inertia", "translation", "none")
 # TaskSpec.motion_axis_role and the scenario library's primary_axis_role.
 MOTION_AXIS_ROLES: tuple[str, ...] = ("free", "transmit")
 # VLMCoachConfig.mode / CoachSpec.mode: the paper's two prompts or one combined prompt.
@@ -282,9 +283,15 @@ class TaskSpec:
     # reference mass; None: the adaptor's 0.707). ManiSkill's light wrist: overdamped, so a turn
     # takes as long per env step as under its benchmark controller (docs/RESULTS.md).
     orientation_zeta: float | None = None
+    # How the orientation gains follow the reference mass (ROTATION_SCALE_MODES): "inertia" for an
+    # armature-heavy wrist (LIBERO); our MuJoCo arm's light wrist "none" (docs/RESULTS.md, issue
+    # 10's sixth session: on the wrist's inertia R1's push bounced, 7-11 runs over 30 N per episode;
+    # with the translational scale the drill's rotations saturated the wrist's torque).
+    rotation_scale: str = "inertia"
 
     def __post_init__(self) -> None:
         check_choice("TaskSpec.motion_axis_role", self.motion_axis_role, MOTION_AXIS_ROLES)
+        check_choice("TaskSpec.rotation_scale", self.rotation_scale, ROTATION_SCALE_MODES)
 
     @property
     def ticks_per_step(self) -> int:

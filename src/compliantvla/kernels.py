@@ -160,6 +160,7 @@ def compiled_tick_supported(config) -> bool:
     return (
         not config.motion.enabled
         and not config.approach.enabled
+        and not config.row_feedforward
         and config.orientation_damping in (ROT_DAMPING_MODES)
     )
 
@@ -433,9 +434,12 @@ def adaptor_tick(
         mi = m_eff[i] if math.isnan(p[P_FIXED_MASS]) else p[P_FIXED_MASS]
         damp[i] = 2.0 * zeta * math.sqrt(max(k_prop[i], 0.0) * mi)
     rot_max[:] = p[P_ROT_K_MAX]
-    by_inertia = p[P_BY_INERTIA] > 0.5
+    rot_mode = p[P_BY_INERTIA]  # 1: on the wrist's inertia, 2: unscaled, 0: the translational scale
+    by_inertia = rot_mode == 1.0
     for i in range(3):
-        if by_inertia:
+        if rot_mode == 2.0:
+            k_o[i] = p[P_ORIENTATION_RATIO] * (k_prop[i] / scale[i] if scaled else k_prop[i])
+        elif by_inertia:
             k_o[i] = p[P_ORIENTATION_RATIO] * (k_prop[i] / scale[i] if scaled else k_prop[i])
             if scaled:  # the rotational scale uses I_ref whenever the translational one is on
                 rs = min(max(m_eff[3 + i] / p[P_REF_INERTIA], 1.0), p[P_MAX_ROT_SCALE])

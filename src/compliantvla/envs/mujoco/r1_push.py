@@ -12,7 +12,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from compliantvla.envs.mujoco.scene import TABLE_TOP_Z_M, FrankaScene
+from compliantvla.envs.mujoco.scene import REFERENCE_MASS_KG, TABLE_TOP_Z_M, FrankaScene
 from compliantvla.formats import ImpedanceRange, TaskSpec
 
 BOX_HALF_M = np.array([0.06, 0.06, 0.05])
@@ -33,6 +33,8 @@ class PushBox(FrankaScene):
         impedance_range=ImpedanceRange(800.0, 2000.0),
         notes="3 kg box, table friction 0.4; paper: pushing stiffness 800-1000 N/m",
         motion_axis_role="transmit",
+        reference_mass_kg=REFERENCE_MASS_KG,
+        rotation_scale="none",
     )
 
     def build(self, spec: mujoco.MjSpec) -> None:

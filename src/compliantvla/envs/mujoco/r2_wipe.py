@@ -12,7 +12,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from compliantvla.envs.mujoco.scene import TABLE_TOP_Z_M, FrankaScene
+from compliantvla.envs.mujoco.scene import REFERENCE_MASS_KG, TABLE_TOP_Z_M, FrankaScene
 from compliantvla.formats import ImpedanceRange, TaskSpec
 
 BOARD_HALF_M = np.array([0.2, 0.15, 0.005])
@@ -35,6 +35,8 @@ class WipeBoard(FrankaScene):
         physics_hz=1000.0,
         impedance_range=ImpedanceRange(300.0, 1500.0),
         notes="whiteboard wiping with a hand-held eraser; paper: wiping stiffness 400-600 N/m",
+        reference_mass_kg=REFERENCE_MASS_KG,
+        rotation_scale="none",
     )
 
     def build(self, spec: mujoco.MjSpec) -> None:

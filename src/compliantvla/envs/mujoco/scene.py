@@ -33,6 +33,12 @@ from compliantvla.rotations import cross3, mat_to_rotvec
 
 TABLE_TOP_Z_M = 0.0
 IMAGE_SIZE_PX = 224
+# The effective mass the coach's N/m are meant for on this arm (TaskSpec.reference_mass_kg; out of
+# contact K is scaled by M_eff / 7 kg, 1x-5x): the menagerie Panda's Lambda is 5-9 kg along x/y in
+# the workspace and 25-29 kg along z near the table, where the arm folds. At 7 kg the top of R1's
+# range keeps the baseline's bandwidth (its 2000 N/m on a ~7 kg axis), and a descent along z keeps up
+# with its rows (R1's descent covered 0.5-0.7 mm of each 8 mm row without: docs/RESULTS.md).
+REFERENCE_MASS_KG = 7.0
 
 
 def look_at_xyaxes(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> list[float]:
