@@ -809,15 +809,20 @@ class FrankaEnvConfig:
 
 
 def _task_spec(task_id: str) -> TaskSpec:
+    """The scene's task, without our MuJoCo arm's reference mass: that scale is the simulated
+    Panda's (its Lambda along z reaches 25-29 kg near the table); on a robot the adaptor is never
+    stiffer than the coach's advice."""
     if task_id == "R2":
         from compliantvla.envs.mujoco.r2_wipe import WipeBoard
 
-        return WipeBoard.task
-    if task_id == "R1":
+        task = WipeBoard.task
+    elif task_id == "R1":
         from compliantvla.envs.mujoco.r1_push import PushBox
 
-        return PushBox.task
-    raise ValueError(f"the Franka backend runs R1 or R2, got {task_id!r}")
+        task = PushBox.task
+    else:
+        raise ValueError(f"the Franka backend runs R1 or R2, got {task_id!r}")
+    return replace(task, reference_mass_kg=None, rotation_scale="inertia")
 
 
 class FrankaEnv:
