@@ -183,14 +183,18 @@ def test_r2_episode_follows_the_servers_advice(
     k_filt = trace["filtered_stiffness_n_per_m"]
     expected, k_coach = _expected_filtered_k(t, log, k_filt[first])
     np.testing.assert_allclose(k_filt[first:], expected[first:], rtol=1e-6)
-    # and the applied K is K_filt times alpha wherever alpha held still over the step: K_final can
-    # only lag it (the tank pays for a rise of alpha), so judged on most steps, not all
+    # and the applied K is K_filt times alpha (times the arm's bandwidth scale out of contact:
+    # M_eff / 7 kg, 1x-5x) wherever alpha held still over the step: K_final can only lag it (the
+    # tank pays for a rise of alpha), so judged on most steps, not all
     alpha = trace["alpha"]
+    m_ref = WipeBoard.task.reference_mass_kg
+    scale = np.clip(trace["effective_mass_kg"][:, :3] / m_ref, 1.0, 5.0)
+    scale[np.asarray(trace["in_contact"], bool)] = 1.0
     free = (alpha > 0.999) & np.vstack([np.ones((1, 3), bool), alpha[:-1] > 0.999])
     sel = free[first:]
     assert sel.mean() > 0.8  # mostly in free space in these 3.5 s
-    ratio = trace["stiffness_n_per_m"][first:] / alpha[first:]
-    assert np.all(trace["stiffness_n_per_m"] <= k_filt * alpha + 1e-6)
+    ratio = trace["stiffness_n_per_m"][first:] / (alpha[first:] * scale[first:])
+    assert np.all(trace["stiffness_n_per_m"] <= k_filt * alpha * scale * (1 + 1e-9) + 1e-6)
     assert np.mean(np.isclose(ratio[sel], k_filt[first:][sel], rtol=0.02)) > 0.9
     # and it reaches each advice: within 5 % of K_B one period plus three filter constants later
     switch_s = log[3]["received_s"]
