@@ -31,8 +31,9 @@ def _count(records: list[dict], key: str, value=True) -> int:
 @pytest.mark.slow
 @pytest.mark.parametrize("task_id", ["R1", "R2"])
 def test_mujoco_adaptor_succeeds_where_the_baseline_breaks(task_id: str) -> None:
-    """Severity 1, seeds 100-103 (measured: R1 baseline 2/4 success, 1 force violation, 4/4 tripping
-    1 kHz; adaptor 4/4, 0, 3/4. R2 baseline 0/4, 4 force violations, 4/4; adaptor 4/4, 0, 4/4)."""
+    """Severity 1, seeds 100-103 (measured with the steered R1 push and this arm's reference mass:
+    R1 baseline 2/4 success, 2 force violations, 4/4 tripping 1 kHz; adaptor 4/4, 0, 4/4. R2
+    baseline 0/4, 4 force violations, 4/4; adaptor 4/4, 0, 4/4)."""
     rec = _both_stages(task_id, range(100, 104), 1.0)
     base, ada = rec["baseline"], rec["adaptor"]
     assert _count(ada, "outcome", "success") == 4, [r["outcome"] for r in ada]
