@@ -10,21 +10,21 @@ finger opening logged at every tick. Every run of 3+ consecutive ticks with an a
 - ``arm``: a fresh touch of the moving arm (the TCP speed 3 ticks before is printed).
 
     .venv/bin/python scripts/trip_causes.py R2 0-4 [severity] [--approach-limit=proximity|command]
-        [--motion-target] [--reference-mass-kg=KG|none] [--adaptor.FIELD=VALUE]
+        [--motion-target] [--adaptor.KNOB VALUE ...]   (the knobs of `compliantvla eval --help`)
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections import Counter
-from dataclasses import replace
 
 import numpy as np
 
-from compliantvla.adaptor import AdaptorConfig
-from compliantvla.evaluation.protocol import ProtocolConfig, run_episode
+from compliantvla.config_cli import ConfigError, add_knob_args, explicit_dests, resolve
+from compliantvla.evaluation.protocol import run_episode
 from compliantvla.evaluation.runner import make_coach, make_env
-from compliantvla.motion import ApproachConfig, MotionConfig
+from compliantvla.formats import APPROACH_GATES
 from compliantvla.policies.factory import PolicySpec, make_policy
 
 LIMIT_N = 30.0
@@ -85,39 +85,23 @@ def trips(rows: list[tuple[float, float, float, float, float]], period_s: float)
     return out
 
 
-def _value(text: str):
-    """A flag's value: None, a number, or the text itself."""
-    if text == "none":
-        return None
-    try:
-        return float(text)
-    except ValueError:
-        return text
-
-
 def main(argv: list[str]) -> int:
-    flags = {a for a in argv if a.startswith("--")}
-    args = [a for a in argv if not a.startswith("--")]
-    if len(args) < 2:
-        print(__doc__)
+    p = argparse.ArgumentParser(description="What trips the 1 kHz verdict (see the module docstring).")
+    p.add_argument("task")
+    p.add_argument("seeds", help="FIRST-LAST")
+    p.add_argument("severity", nargs="?", type=float, default=1.0)
+    # the eval CLI's shorthands, by their dests (config_cli.SHORTHANDS)
+    p.add_argument("--approach-limit", nargs="?", const="command", default=None, choices=APPROACH_GATES)
+    p.add_argument("--motion-target", action="store_true")
+    add_knob_args(p)  # every --adaptor.* knob, as `compliantvla eval` takes it
+    args = p.parse_args(argv)
+    try:
+        cfg = resolve(args, explicit_dests(p, argv)).protocol
+    except ConfigError as err:
+        print(f"trip_causes.py: {err}", file=sys.stderr)
         return 2
-    task, seeds = args[0], args[1]
-    sev = float(args[2]) if len(args) > 2 else 1.0
-    lo, hi = (int(x) for x in seeds.split("-"))
-    adaptor = AdaptorConfig()
-    for gate in ("command", "proximity"):
-        if f"--approach-limit={gate}" in flags:
-            adaptor = replace(adaptor, approach=ApproachConfig(enabled=True, gate=gate))
-    if "--motion-target" in flags:
-        adaptor = replace(adaptor, motion=MotionConfig(enabled=True))
-    for flag in flags:
-        if flag.startswith("--reference-mass-kg="):
-            value = flag.split("=", 1)[1]
-            adaptor = replace(adaptor, reference_mass_kg=None if value == "none" else float(value))
-        if flag.startswith("--adaptor."):  # any AdaptorConfig field: --adaptor.contact_hold_s=1.0
-            name, value = flag[len("--adaptor.") :].split("=", 1)
-            adaptor = replace(adaptor, **{name: _value(value)})
-    cfg = ProtocolConfig(adaptor=adaptor)
+    task, sev = args.task, args.severity
+    lo, hi = (int(x) for x in args.seeds.split("-"))
     env = make_env(task)
     kinds: Counter[str] = Counter()
     tripped = 0

@@ -18,13 +18,16 @@ Gain pipeline per tick (SPEC.md section 2)::
     D_final  = 2 zeta sqrt(K_final M_eff),  M_eff = diag(Lambda)[:3], zeta = 0.7
     K_o      = 0.15 K_final,  D_o = 2 * 0.707 sqrt(K_o)  (SPEC's unit inertia; the inertia-aware
                modes "unit_capped" / "lambda" measured worse on ManiSkill T1, docs/RESULTS.md)
-    with a reference mass m_ref (LIBERO, ManiSkill): K_o = 0.15 K * I_o / (0.15 m_ref), 1x-20x, out
-               of contact, 0.15 K in contact, D_o = 2 zeta_o sqrt(K_o I_o), I_o = diag(Lambda)[3:]
-               (rotation_scale; zeta_o the task's orientation_zeta: 0.707, ManiSkill 2.5)
+    with a reference mass m_ref, by the task's rotation_scale: "inertia" (LIBERO, ManiSkill):
+               K_o = 0.15 K * I_o / (0.15 m_ref), 1x-20x, out of contact, 0.15 K in contact,
+               D_o = 2 zeta_o sqrt(K_o I_o), I_o = diag(Lambda)[3:] (zeta_o the task's
+               orientation_zeta: 0.707, ManiSkill 2.5); "none" (our MuJoCo arm): 0.15 of the
+               unscaled K, unit inertia; "translation": 0.15 of the scaled K, unit inertia
 
 Gain decreases pass the filter at once (``fast_gain_decrease``; the safe direction), increases go
-through the filter and the tank. With ``reference_mass_kg`` (the task's: LIBERO, ManiSkill), K_final
-is scaled by M_eff / m_ref per axis so free motion keeps the baseline controller's bandwidth.
+through the filter and the tank. With ``reference_mass_kg`` (the task's: LIBERO 10 kg, ManiSkill
+3.5 kg, our MuJoCo arm 7 kg), K_final is scaled by M_eff / m_ref per axis (1x-5x) out of contact so
+free motion keeps the baseline controller's bandwidth.
 
 The Cartesian target is "measured pose + row" per env step (the OSC convention) by default; with
 ``MotionConfig(enabled=True)`` it is ``motion.EquilibriumTarget``: the rows' deltas integrated with
@@ -125,7 +128,7 @@ class AdaptorConfig:
     # the same bandwidth as the translation, e.g. OSC's sqrt(150) rad/s on LIBERO at 1500 N/m) and
     # damps it on I_o (LIBERO's wrist carries 1-90 kg m^2 of armature: the unit-inertia D_o leaves
     # it at zeta ~0.2); "translation": the translational axes' mass scale, unit-inertia damping.
-    # None: the task's (TaskSpec.rotation_scale: "inertia", our MuJoCo arm "translation").
+    # None: the task's (TaskSpec.rotation_scale: "inertia", our MuJoCo arm "none").
     rotation_scale: str | None = None
     max_rotation_scale: float = 20.0
     # contact as the adaptor sees it, at the tick: the 20 ms low-passed |F| above the onset
@@ -233,10 +236,9 @@ class Adaptor:
         self._brake_wrench = np.zeros(6)
         self._guarded_target = np.zeros(3)
         self._soft_threshold_n = cfg.soft_threshold_n  # resolved once, not per tick
-        # the orientation gains follow the wrist's inertia (rotation_scale), relative to I_ref
-        self._rot_by_inertia = cfg.rotation_scale in (None, "inertia") and cfg.reference_mass_kg is not None
-        # "none": the orientation gains as without a reference mass (0.15 of the unscaled K)
-        self._rot_unscaled = cfg.rotation_scale == "none"
+        # how the orientation gains follow the reference mass (ROTATION_SCALE_MODES; None: as
+        # for_task leaves it without a task, "inertia"); without one they are never scaled
+        self._rot_mode = (cfg.rotation_scale or "inertia") if cfg.reference_mass_kg is not None else "none"
         self._rot_zeta = imp.ORIENTATION_ZETA if cfg.orientation_zeta is None else cfg.orientation_zeta
         self._ref_inertia_kg_m2 = (
             cfg.orientation_ratio * cfg.reference_mass_kg if cfg.reference_mass_kg is not None else None
@@ -314,8 +316,7 @@ class Adaptor:
         p[kernels.P_ZETA] = cfg.zeta
         p[kernels.P_ROT_K_MIN] = cfg.limits.rot_stiffness_min_nm_per_rad
         p[kernels.P_ROT_K_MAX] = cfg.limits.rot_stiffness_max_nm_per_rad
-        # the rotation mode: 1 on the wrist's inertia, 2 unscaled, 0 with the translational scale
-        p[kernels.P_BY_INERTIA] = 1.0 if self._rot_by_inertia else (2.0 if self._rot_unscaled else 0.0)
+        p[kernels.P_ROT_MODE] = kernels.ROT_SCALE_MODES[self._rot_mode]
         p[kernels.P_ORIENTATION_RATIO] = cfg.orientation_ratio
         p[kernels.P_REF_INERTIA] = kernels.none_as_nan(self._ref_inertia_kg_m2)
         p[kernels.P_MAX_ROT_SCALE] = cfg.max_rotation_scale
@@ -614,27 +615,21 @@ class Adaptor:
         g.stiffness_n_per_m = k_prop
         g.damping_ns_per_m = imp.critical_damping(k_prop, mass, cfg.zeta)
         rot_max = cfg.limits.rot_stiffness_max_nm_per_rad
-        by_inertia = self._rot_by_inertia
-        if by_inertia:
-            # K_o from the unscaled K, scaled by the wrist's own inertia (out of contact)
-            k_o = imp.orientation_stiffness(
-                k_prop if scale is None else k_prop / scale, cfg.orientation_ratio
-            )
-            rot_scale = imp.bandwidth_scale(
-                m_eff[3:], None if ref_mass is None else self._ref_inertia_kg_m2, cfg.max_rotation_scale
-            )
-            if rot_scale is not None:
-                k_o = k_o * rot_scale
-                rot_max = rot_max * rot_scale
-        elif self._rot_unscaled:
-            k_o = imp.orientation_stiffness(
-                k_prop if scale is None else k_prop / scale, cfg.orientation_ratio
-            )
-        else:
+        by_inertia = self._rot_mode == "inertia"
+        if self._rot_mode == "translation":
             # the rotational clamp scales with the translational one (bandwidth, not hardware, on a
             # sim arm whose inertia is scaled)
             k_o = imp.orientation_stiffness(k_prop, cfg.orientation_ratio)
             rot_max = rot_max if scale is None else rot_max * scale
+        else:
+            # K_o from the unscaled K; "inertia": scaled by the wrist's own inertia (out of contact)
+            k_o = imp.orientation_stiffness(
+                k_prop if scale is None else k_prop / scale, cfg.orientation_ratio
+            )
+            if by_inertia and ref_mass is not None:
+                rot_scale = imp.bandwidth_scale(m_eff[3:], self._ref_inertia_kg_m2, cfg.max_rotation_scale)
+                k_o = k_o * rot_scale
+                rot_max = rot_max * rot_scale
         g.rot_stiffness_nm_per_rad = np.clip(k_o, cfg.limits.rot_stiffness_min_nm_per_rad, rot_max)
         if by_inertia or cfg.orientation_damping == "lambda":
             g.rot_damping_nms_per_rad = imp.orientation_damping_from_inertia(

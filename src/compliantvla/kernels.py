@@ -92,7 +92,7 @@ STATUS_BAD_TORQUE = 3  # the law's output is not finite (the reference's backsto
     P_ZETA,
     P_ROT_K_MIN,
     P_ROT_K_MAX,
-    P_BY_INERTIA,
+    P_ROT_MODE,
     P_ORIENTATION_RATIO,
     P_REF_INERTIA,
     P_MAX_ROT_SCALE,
@@ -113,6 +113,8 @@ STATUS_BAD_TORQUE = 3  # the law's output is not finite (the reference's backsto
     N_PARAMS,
 ) = range(41)
 ROT_DAMPING_MODES = {"unit": 0, "unit_capped": 1, "lambda": 2}
+# P_ROT_MODE: how the orientation gains follow the reference mass (formats.ROTATION_SCALE_MODES)
+ROT_SCALE_MODES = {"translation": 0, "inertia": 1, "none": 2}
 
 # the scalars adaptor_tick reads and writes (``scal``)
 # (this order: Adaptor.enter_compiled / leave_compiled move them as one slice)
@@ -434,21 +436,19 @@ def adaptor_tick(
         mi = m_eff[i] if math.isnan(p[P_FIXED_MASS]) else p[P_FIXED_MASS]
         damp[i] = 2.0 * zeta * math.sqrt(max(k_prop[i], 0.0) * mi)
     rot_max[:] = p[P_ROT_K_MAX]
-    rot_mode = p[P_BY_INERTIA]  # 1: on the wrist's inertia, 2: unscaled, 0: the translational scale
+    rot_mode = p[P_ROT_MODE]  # ROT_SCALE_MODES
     by_inertia = rot_mode == 1.0
     for i in range(3):
-        if rot_mode == 2.0:
-            k_o[i] = p[P_ORIENTATION_RATIO] * (k_prop[i] / scale[i] if scaled else k_prop[i])
-        elif by_inertia:
-            k_o[i] = p[P_ORIENTATION_RATIO] * (k_prop[i] / scale[i] if scaled else k_prop[i])
-            if scaled:  # the rotational scale uses I_ref whenever the translational one is on
-                rs = min(max(m_eff[3 + i] / p[P_REF_INERTIA], 1.0), p[P_MAX_ROT_SCALE])
-                k_o[i] = k_o[i] * rs
-                rot_max[i] = rot_max[i] * rs
-        else:
+        if rot_mode == 0.0:  # with the translational scale
             k_o[i] = p[P_ORIENTATION_RATIO] * k_prop[i]
             if scaled:
                 rot_max[i] = rot_max[i] * scale[i]
+        else:  # from the unscaled K; "inertia" scales it by the wrist's own inertia
+            k_o[i] = p[P_ORIENTATION_RATIO] * (k_prop[i] / scale[i] if scaled else k_prop[i])
+            if by_inertia and scaled:  # the rotational scale uses I_ref whenever the translational one is on
+                rs = min(max(m_eff[3 + i] / p[P_REF_INERTIA], 1.0), p[P_MAX_ROT_SCALE])
+                k_o[i] = k_o[i] * rs
+                rot_max[i] = rot_max[i] * rs
         k_o[i] = min(max(k_o[i], p[P_ROT_K_MIN]), rot_max[i])
     mode = p[P_ROT_DAMPING_MODE]
     rz = p[P_ROT_ZETA]

@@ -822,7 +822,7 @@ def _task_spec(task_id: str) -> TaskSpec:
         task = PushBox.task
     else:
         raise ValueError(f"the Franka backend runs R1 or R2, got {task_id!r}")
-    return replace(task, reference_mass_kg=None, rotation_scale="inertia")
+    return replace(task, reference_mass_kg=None)
 
 
 class FrankaEnv:
