@@ -44,15 +44,18 @@ def test_r1_push_squares_to_the_face_and_leans_against_the_drift() -> None:
         assert push.name == "push" and push.pos[1] == pytest.approx(lean), drift
 
 
-@pytest.mark.parametrize("seed", [0, 5, 9])
-def test_r1_clean_push_keeps_the_box_on_its_line_under_the_stiff_baseline(seed: int) -> None:
-    """Tuning seeds whose box the unsteered push (fixed line) left 2.6-2.9 cm to the side of the
-    target (baseline timeouts); steered, they succeed."""
+@pytest.fixture(scope="module")
+def r1_env():
     from compliantvla.envs.mujoco.r1_push import PushBox
 
     env = PushBox(render=False)
-    try:
-        rec, _, _ = run_episode(env, stand_in("R1", 0.0), "baseline", seed, None, ProtocolConfig())
-    finally:
-        env.close()
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize("seed", [0, 5, 9])
+def test_r1_clean_push_keeps_the_box_on_its_line_under_the_stiff_baseline(r1_env, seed: int) -> None:
+    """Tuning seeds whose box the unsteered push (fixed line) left 2.6-2.9 cm to the side of the
+    target (baseline timeouts); steered, they succeed."""
+    rec, _, _ = run_episode(r1_env, stand_in("R1", 0.0), "baseline", seed, None, ProtocolConfig())
     assert rec["outcome"] == "success", rec["reason"]
